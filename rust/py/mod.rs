@@ -1,0 +1,11 @@
+//! Thin pyo3 bindings: validated numpy in, numpy out, the GIL released around the work.
+//! No algorithm lives here.
+
+mod lie;
+pub mod validate;
+
+use pyo3::prelude::*;
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    lie::register(m)
+}

@@ -1,0 +1,234 @@
+//! The one place that turns Python objects into validated Rust data and Rust results back
+//! into numpy arrays. Every binding goes through it, so every binding gets the same checks:
+//! type, dtype, shape, emptiness, C-contiguity and finiteness, each failure a `TypeError` or
+//! `ValueError` that names the argument and says what was expected.
+
+use crate::error::Error;
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{
+    dtype, IntoPyArray, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use rayon::prelude::*;
+
+/// Batches at least this long are mapped in parallel.
+const PARALLEL_ROWS: usize = 2048;
+
+pub fn to_py_err(e: Error) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+fn shape_text(shape: &[usize]) -> String {
+    let parts: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    if parts.len() == 1 {
+        format!("({},)", parts[0])
+    } else {
+        format!("({})", parts.join(", "))
+    }
+}
+
+fn expected_text(row_shape: &[usize], allow_single: bool) -> String {
+    let mut batched = vec!["N".to_string()];
+    batched.extend(row_shape.iter().map(|d| d.to_string()));
+    let b = format!("({})", batched.join(", "));
+    if allow_single {
+        format!("{b} or {}", shape_text(row_shape))
+    } else {
+        b
+    }
+}
+
+/// A validated float64 array copied out of Python: rows of `row_len` values.
+///
+/// The copy is deliberate: Python may write to a read-only view while Rust works with the
+/// GIL released (rust-numpy #497).
+#[derive(Clone, Debug)]
+pub struct Rows {
+    pub data: Vec<f64>,
+    pub n: usize,
+    pub row_len: usize,
+    /// False when the input was a single row without the leading N dimension.
+    pub batched: bool,
+}
+
+impl Rows {
+    pub fn row(&self, i: usize) -> &[f64] {
+        // Broadcasting: a single row serves every index.
+        let i = if self.n == 1 { 0 } else { i };
+        &self.data[i * self.row_len..(i + 1) * self.row_len]
+    }
+}
+
+/// Validates a float64 array of shape `(N, *row_shape)` (or `row_shape` when
+/// `allow_single`), non-empty, C-contiguous and finite.
+pub fn float_rows(
+    obj: &Bound<'_, PyAny>,
+    name: &str,
+    row_shape: &[usize],
+    allow_single: bool,
+) -> PyResult<Rows> {
+    let py = obj.py();
+    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
+        let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of float64, got {ty}"))
+    })?;
+    if !arr.dtype().is_equiv_to(&dtype::<f64>(py)) {
+        return Err(PyTypeError::new_err(format!(
+            "{name} must have dtype float64, got {}",
+            arr.dtype()
+        )));
+    }
+    let shape = arr.shape().to_vec();
+    let (n, batched) = if shape.len() == row_shape.len() + 1 && shape[1..] == *row_shape {
+        (shape[0], true)
+    } else if allow_single && shape == row_shape {
+        (1, false)
+    } else {
+        return Err(PyValueError::new_err(format!(
+            "{name} must have shape {}, got {}",
+            expected_text(row_shape, allow_single),
+            shape_text(&shape)
+        )));
+    };
+    if n == 0 || row_shape.contains(&0) {
+        return Err(PyValueError::new_err(format!("{name} must not be empty")));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
+        )));
+    }
+    let typed = arr.cast::<PyArrayDyn<f64>>()?;
+    let view = typed.try_readonly()?;
+    let data = view
+        .as_slice()
+        .map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?
+        .to_vec();
+    let row_len: usize = row_shape.iter().product();
+    if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be finite; row {} contains NaN or inf",
+            bad / row_len
+        )));
+    }
+    Ok(Rows { data, n, row_len, batched })
+}
+
+/// Checks that every row holds a unit quaternion `[qx qy qz qw]` at `offset`.
+pub fn check_unit_quaternions(rows: &Rows, name: &str, offset: usize) -> PyResult<()> {
+    for i in 0..rows.n {
+        let q = &rows.row(i)[offset..offset + 4];
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if (norm - 1.0).abs() > 1e-6 {
+            return Err(PyValueError::new_err(format!(
+                "{name}: row {i} has a quaternion [qx qy qz qw] of norm {norm:.6}; \
+                 expected a unit quaternion"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that the value at `offset` of every row is strictly positive.
+pub fn check_positive(rows: &Rows, name: &str, offset: usize, what: &str) -> PyResult<()> {
+    for i in 0..rows.n {
+        let v = rows.row(i)[offset];
+        if v <= 0.0 {
+            return Err(PyValueError::new_err(format!(
+                "{name}: row {i} has {what} {v}; expected > 0"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The common row count of broadcast inputs (each has N rows or a single one).
+pub fn broadcast_rows(inputs: &[(&Rows, &str)]) -> PyResult<(usize, bool)> {
+    let n = inputs.iter().map(|(r, _)| r.n).max().unwrap_or(1);
+    for (r, name) in inputs {
+        if r.n != n && r.n != 1 {
+            let names: Vec<&str> = inputs.iter().map(|(_, nm)| *nm).collect();
+            return Err(PyValueError::new_err(format!(
+                "{} must have matching lengths (or length 1); {name} has {} rows, expected {n}",
+                names.join(", "),
+                r.n
+            )));
+        }
+    }
+    Ok((n, inputs.iter().any(|(r, _)| r.batched)))
+}
+
+pub fn to_numpy<'py>(
+    py: Python<'py>,
+    data: Vec<f64>,
+    shape: Vec<usize>,
+) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+    let arr = ArrayD::from_shape_vec(IxDyn(&shape), data)
+        .map_err(|e| PyValueError::new_err(format!("internal shape error: {e}")))?;
+    Ok(arr.into_pyarray(py))
+}
+
+/// Computes `f(row_index, output_row)` for `n` rows of `width` values with the GIL
+/// released, in parallel for long batches. The first error, by row, becomes a `ValueError`.
+pub fn compute_rows<F>(py: Python<'_>, n: usize, width: usize, f: F) -> PyResult<Vec<f64>>
+where
+    F: Fn(usize, &mut [f64]) -> Result<(), Error> + Sync,
+{
+    let mut out = vec![0.0; n * width];
+    let result: Result<(), Error> = py.detach(|| {
+        if n >= PARALLEL_ROWS {
+            out.par_chunks_mut(width).enumerate().try_for_each(|(i, o)| f(i, o))
+        } else {
+            out.chunks_mut(width).enumerate().try_for_each(|(i, o)| f(i, o))
+        }
+    });
+    result.map_err(to_py_err)?;
+    Ok(out)
+}
+
+fn batch_shape(n: usize, batched: bool, row: &[usize]) -> Vec<usize> {
+    let mut shape = if batched { vec![n] } else { vec![] };
+    shape.extend_from_slice(row);
+    shape
+}
+
+/// Like `compute_rows`, returning an array of shape `(n, *out_row)` (or `out_row` when the
+/// inputs were single rows).
+pub fn map_rows<'py, F>(
+    py: Python<'py>,
+    n: usize,
+    batched: bool,
+    out_row: &[usize],
+    f: F,
+) -> PyResult<Bound<'py, PyArrayDyn<f64>>>
+where
+    F: Fn(usize, &mut [f64]) -> Result<(), Error> + Sync,
+{
+    let out = compute_rows(py, n, out_row.iter().product(), f)?;
+    to_numpy(py, out, batch_shape(n, batched, out_row))
+}
+
+/// Splits packed rows into one array per part (each part has its own row shape).
+pub fn split_rows<'py>(
+    py: Python<'py>,
+    packed: &[f64],
+    n: usize,
+    batched: bool,
+    parts: &[&[usize]],
+) -> PyResult<Vec<Bound<'py, PyArrayDyn<f64>>>> {
+    let sizes: Vec<usize> = parts.iter().map(|p| p.iter().product()).collect();
+    let width: usize = sizes.iter().sum();
+    let mut offset = 0;
+    let mut arrays = Vec::with_capacity(parts.len());
+    for (part, size) in parts.iter().zip(&sizes) {
+        let mut data = Vec::with_capacity(n * size);
+        for row in packed.chunks(width) {
+            data.extend_from_slice(&row[offset..offset + size]);
+        }
+        arrays.push(to_numpy(py, data, batch_shape(n, batched, part))?);
+        offset += size;
+    }
+    Ok(arrays)
+}
