@@ -607,15 +607,14 @@ def _differentiable_calls(group, x):
 @pytest.mark.parametrize("group", ["so3", "se3", "sim3"])
 @pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-9, 1e-6, 1e-4, PI - 1e-9])
 def test_gradients_are_finite_at_zero_tiny_and_near_pi(group, angle, dtype):
-    sigmas = [0.0] if group == "sim3" else [None]
-    for sigma in sigmas + ([1e-9, 1.0] if group == "sim3" else []):
-        x = _grad_tangent(group, angle).to(dtype)
-        if sigma is not None:
-            x[6] = sigma
-        x.requires_grad_()
-        for i, out in enumerate(_differentiable_calls(group, x)):
-            (grad,) = torch.autograd.grad(out.sum(), x, retain_graph=True)
-            assert bool(torch.isfinite(grad).all()), (group, angle, sigma, i, grad)
+    x = _grad_tangent(group, angle).to(dtype)
+    if group == "sim3":  # σ = 0 exactly, tiny, and on the moment switch
+        x = x.repeat(3, 1)
+        x[:, 6] = torch.tensor([0.0, 1e-9, 1.0])
+    x.requires_grad_()
+    for i, out in enumerate(_differentiable_calls(group, x)):
+        (grad,) = torch.autograd.grad(out.sum(), x, retain_graph=True)
+        assert bool(torch.isfinite(grad).all()), (group, angle, i, grad)
 
 
 def test_log_gradient_at_exact_identity_is_exact():

@@ -1,0 +1,50 @@
+"""The `mambavo` command line: `mambavo selfcheck | eval ...`.
+
+Subcommands import their modules lazily, so `mambavo --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Optional, Sequence
+
+
+def _selfcheck(args: argparse.Namespace) -> int:
+    from mambavo.selfcheck import main
+
+    return main(seed=args.seed)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from mambavo.eval.cli import run
+
+    return run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mambavo import __version__
+
+    parser = argparse.ArgumentParser(prog="mambavo", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"mambavo {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    check = sub.add_parser("selfcheck", help="check the installation (Rust core vs torch)")
+    check.add_argument("--seed", type=int, default=0)
+    check.set_defaults(handler=_selfcheck)
+
+    ev = sub.add_parser("eval", help="ATE/RPE of an estimated trajectory against ground truth")
+    from mambavo.eval.cli import add_arguments
+
+    add_arguments(ev)
+    ev.set_defaults(handler=_eval)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.handler(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
