@@ -3,6 +3,7 @@
 //! Pure-Rust modules hold the algorithms; `py` (feature `python`) holds the thin pyo3
 //! bindings that maturin builds into `mambavo._core`.
 
+pub mod ba;
 pub mod camera;
 pub mod error;
 pub mod lie;

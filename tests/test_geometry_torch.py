@@ -144,7 +144,8 @@ def tangents(group, angles, seed=0, sigmas=None, dtype=F64):
     """A batch of tangents with the given rotation angles (random axes, ρ, σ)."""
     gen = torch.Generator().manual_seed(seed)
     n = len(angles)
-    phi = unit(torch.randn(n, 3, generator=gen, dtype=F64)) * torch.tensor(angles, dtype=F64)[:, None]
+    axes = unit(torch.randn(n, 3, generator=gen, dtype=F64))
+    phi = axes * torch.tensor(angles, dtype=F64)[:, None]
     if group == "so3":
         out = phi
     else:
@@ -162,9 +163,8 @@ def tangents(group, angles, seed=0, sigmas=None, dtype=F64):
 def random_elements(group, n, seed, dtype=F64):
     """Group elements, including rotations past π (qw < 0) and tiny ones."""
     gen = torch.Generator().manual_seed(seed)
-    angles = torch.cat(
-        [torch.rand(n - 4, generator=gen, dtype=F64) * 2 * PI, torch.tensor([0.0, 1e-9, PI - 1e-9, 4.0])]
-    ).tolist()
+    generic = torch.rand(n - 4, generator=gen, dtype=F64) * 2 * PI
+    angles = torch.cat([generic, torch.tensor([0.0, 1e-9, PI - 1e-9, 4.0], dtype=F64)]).tolist()
     return GROUPS[group]["exp"](tangents(group, angles, seed=seed + 1)).to(dtype)
 
 
@@ -194,7 +194,8 @@ def test_exp_matches_matrix_exp_of_hat(group):
     for x in xs:
         ref = g["ref_exp"](x)
         # relative to the element's size: e^σ reaches e^5 here
-        assert_close(g["matrix"](g["exp"](x)), ref, 2e-13, scale=ref.abs().amax((-1, -2), keepdim=True))
+        scale = ref.abs().amax((-1, -2), keepdim=True)
+        assert_close(g["matrix"](g["exp"](x)), ref, 2e-13, scale=scale)
 
 
 def test_so3_exp_quaternion_sign_rule():
@@ -296,7 +297,8 @@ def test_compose_inverse_act_and_matrix_are_consistent(group, dtype):
 
     assert_close(g["matrix"](g["compose"](A, g["inverse"](A))), eye, tol)
     assert_close(g["matrix"](g["compose"](g["inverse"](A), A)), eye, tol)
-    assert_close(g["inverse"](g["compose"](A, B)), g["compose"](g["inverse"](B), g["inverse"](A)), tol)
+    inv = g["inverse"]
+    assert_close(inv(g["compose"](A, B)), g["compose"](inv(B), inv(A)), tol)
     assert_close(g["compose"](g["compose"](A, B), C), g["compose"](A, g["compose"](B, C)), tol)
     assert_close(g["act"](g["compose"](A, B), p), g["act"](A, g["act"](B, p)), tol)
     assert_close(g["matrix"](g["compose"](A, B)), g["matrix"](A) @ g["matrix"](B), tol)
@@ -356,7 +358,8 @@ def test_so3_from_matrix_round_trip_all_branches():
 def test_adjoint_conjugates_exp(group):
     g = GROUPS[group]
     T = random_elements(group, 24, 21)
-    x = tangents(group, torch.rand(24, generator=torch.Generator().manual_seed(2)).mul(3.0).tolist(), seed=22)
+    angles = torch.rand(24, generator=torch.Generator().manual_seed(2)).mul(3.0).tolist()
+    x = tangents(group, angles, seed=22)
     lhs = g["compose"](g["compose"](T, g["exp"](x)), g["inverse"](T))
     rhs = g["exp"]((g["adjoint"](T) @ x.unsqueeze(-1)).squeeze(-1))
     assert_close(g["matrix"](lhs), g["matrix"](rhs), 1e-12)
@@ -429,7 +432,8 @@ def test_se3_left_jacobian_matches_adjoint_series():
     # Barfoot's closed-form Q against Σ ad^k/(k+1)! (both sides of the series switch)
     angles = SPECIAL_ANGLES + [0.0999, 0.1001, 0.2, 3.6, 6.0]
     for seed in range(3):
-        xi = tangents("se3", angles, seed=60 + seed) * torch.tensor([5.0] * 3 + [1.0] * 3, dtype=F64)
+        xi = tangents("se3", angles, seed=60 + seed)
+        xi[:, :3] *= 5.0
         assert_close(G.se3_left_jacobian(xi), ref_phi1(G.se3_ad(xi)), 1e-13)
         assert_close(G.se3_right_jacobian(xi), ref_phi1(-G.se3_ad(xi)), 1e-13)
         phi = xi[:, 3:]
@@ -480,7 +484,8 @@ def _camera_setup(seed):
     T_cw = G.se3_exp(tangents("se3", [0.2, 0.5, 1.0, 0.05], seed=seed) * 0.5)
     K = torch.tensor([[500.0, 480.0, 320.0, 240.0]], dtype=F64).expand(4, 4)
     # world points in front of every camera: camera-frame points mapped back to the world
-    P_c = torch.cat([torch.randn(4, 2, generator=gen, dtype=F64), 2 + torch.rand(4, 1, generator=gen, dtype=F64)], -1)
+    xy = torch.randn(4, 2, generator=gen, dtype=F64)
+    P_c = torch.cat([xy, 2 + torch.rand(4, 1, generator=gen, dtype=F64)], -1)
     X = G.se3_act(G.se3_inverse(T_cw), P_c)
     return T_cw, K, X
 
@@ -494,7 +499,9 @@ def test_project_points_values_and_jacobians():
     assert_close(G.project_points(T_cw, K, X), pixels, 0.0)
     for i in range(4):
         T, k, x = T_cw[i], K[i], X[i]
-        fd_pose = _fd_jacobian(lambda d: G.project_points(G.se3_compose(G.se3_exp(d), T), k, x), torch.zeros(6))
+        fd_pose = _fd_jacobian(
+            lambda d: G.project_points(G.se3_compose(G.se3_exp(d), T), k, x), torch.zeros(6)
+        )
         fd_point = _fd_jacobian(lambda d: G.project_points(T, k, x + d), torch.zeros(3))
         assert_close(J_pose[i], fd_pose, 1e-6, scale=500.0)  # pixel units: ~1e-9 relative
         assert_close(J_point[i], fd_point, 1e-6, scale=500.0)
@@ -507,7 +514,9 @@ def test_project_inverse_depth_values_and_jacobians():
     X_h = G.se3_act(T_hw, X)
     uv_h = G.project_points(T_hw, K_h, X)
     rho = 1.0 / X_h[:, 2]
-    pixels, depth, J_h, J_t, J_rho = G.project_inverse_depth(T_hw, T_tw, K_h, K_t, uv_h, rho, jacobians=True)
+    pixels, depth, J_h, J_t, J_rho = G.project_inverse_depth(
+        T_hw, T_tw, K_h, K_t, uv_h, rho, jacobians=True
+    )
     # the same world point, projected directly into the target
     assert_close(pixels, G.project_points(T_tw, K_t, X), 1e-9, scale=500.0)
     assert_close(depth, G.se3_act(T_tw, X)[:, 2], 1e-12)
@@ -520,8 +529,9 @@ def test_project_inverse_depth_values_and_jacobians():
         def proj(host=args[0], target=args[1], r=args[5]):
             return G.project_inverse_depth(host, target, args[2], args[3], args[4], r)[0]
 
-        fd_h = _fd_jacobian(lambda d: proj(host=G.se3_compose(G.se3_exp(d), args[0])), torch.zeros(6))
-        fd_t = _fd_jacobian(lambda d: proj(target=G.se3_compose(G.se3_exp(d), args[1])), torch.zeros(6))
+        zero6 = torch.zeros(6)
+        fd_h = _fd_jacobian(lambda d: proj(host=G.se3_compose(G.se3_exp(d), args[0])), zero6)
+        fd_t = _fd_jacobian(lambda d: proj(target=G.se3_compose(G.se3_exp(d), args[1])), zero6)
         fd_r = (proj(r=rho[i] + FD_STEP) - proj(r=rho[i] - FD_STEP)) / (2 * FD_STEP)
         assert_close(J_h[i], fd_h, 1e-6, scale=500.0)
         assert_close(J_t[i], fd_t, 1e-6, scale=500.0)
@@ -532,10 +542,12 @@ def test_projection_broadcasts_over_points():
     T_cw, K, X = _camera_setup(93)
     pts = X[None, :, :].expand(4, 4, 3)  # every point in every camera
     pixels, J_pose, J_point = G.project_points(T_cw[:, None], K[:1], pts, jacobians=True)
-    assert pixels.shape == (4, 4, 2) and J_pose.shape == (4, 4, 2, 6) and J_point.shape == (4, 4, 2, 3)
+    assert pixels.shape == (4, 4, 2)
+    assert J_pose.shape == (4, 4, 2, 6) and J_point.shape == (4, 4, 2, 3)
     assert_close(pixels[2, 1], G.project_points(T_cw[2], K[0], X[1]), 1e-13)
     uv = torch.full((5, 2), 300.0, dtype=F64)
-    out = G.project_inverse_depth(T_cw[0], T_cw[1], K[0], K[1], uv, torch.linspace(0.1, 1.0, 5, dtype=F64), True)
+    rho = torch.linspace(0.1, 1.0, 5, dtype=F64)
+    out = G.project_inverse_depth(T_cw[0], T_cw[1], K[0], K[1], uv, rho, True)
     assert [tuple(o.shape) for o in out] == [(5, 2), (5,), (5, 2, 6), (5, 2, 6), (5, 2)]
 
 
@@ -578,9 +590,8 @@ def test_gradcheck_sim3_across_sigma_branches(sigma, angle):
 
 def test_gradcheck_projection():
     T_cw, K, X = _camera_setup(94)
-    assert torch.autograd.gradcheck(
-        G.project_points, (T_cw.clone().requires_grad_(), K.clone().requires_grad_(), X.clone().requires_grad_())
-    )
+    inputs = tuple(a.clone().requires_grad_() for a in (T_cw, K, X))
+    assert torch.autograd.gradcheck(G.project_points, inputs)
     uv = torch.tensor([[310.0, 250.0], [100.0, 400.0]], dtype=F64, requires_grad=True)
     rho = torch.tensor([0.4, 0.2], dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(
@@ -621,9 +632,11 @@ def test_log_gradient_at_exact_identity_is_exact():
     # d log(q)/dv = 2 I at q = [0, 0, 0, 1]
     q = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64, requires_grad=True)
     jac = torch.autograd.functional.jacobian(G.so3_log, q)
-    assert_close(jac, torch.cat([2 * torch.eye(3, dtype=F64), torch.zeros(3, 1, dtype=F64)], -1), 1e-15)
+    expected = torch.cat([2 * torch.eye(3, dtype=F64), torch.zeros(3, 1, dtype=F64)], -1)
+    assert_close(jac, expected, 1e-15)
     jac = torch.autograd.functional.jacobian(G.so3_exp, torch.zeros(3, dtype=F64))
-    assert_close(jac, torch.cat([0.5 * torch.eye(3, dtype=F64), torch.zeros(1, 3, dtype=F64)], 0), 1e-15)
+    expected = torch.cat([0.5 * torch.eye(3, dtype=F64), torch.zeros(1, 3, dtype=F64)], 0)
+    assert_close(jac, expected, 1e-15)
 
 
 # --------------------------------------------------------------------------------------------
@@ -663,15 +676,15 @@ def test_leading_dimensions_broadcast(group):
 def test_no_hard_coded_device():
     # on the meta device any tensor created on the CPU would raise a device mismatch
     m = torch.device("meta")
-    xi, zeta, p = torch.randn(5, 6, device=m), torch.randn(5, 7, device=m), torch.randn(5, 3, device=m)
+    xi, zeta = torch.randn(5, 6, device=m), torch.randn(5, 7, device=m)
+    p, uv, k = torch.randn(5, 3, device=m), torch.randn(5, 2, device=m), torch.randn(4, device=m)
     T, S = G.se3_exp(xi), G.sim3_exp(zeta)
     outs = [
         G.so3_log(T[:, 3:]), G.so3_from_matrix(G.so3_matrix(T[:, 3:])), G.so3_left_jacobian_inv(p),
         G.se3_log(T), G.se3_left_jacobian_inv(xi), G.se3_adjoint(T), G.se3_matrix(T),
         G.sim3_log(S), G.sim3_left_jacobian_inv(zeta), G.sim3_adjoint(S), G.sim3_matrix(S),
-        *G.project_points(T, torch.randn(5, 4, device=m), p, jacobians=True),
-        *G.project_inverse_depth(T, T, torch.randn(4, device=m), torch.randn(4, device=m),
-                                 torch.randn(5, 2, device=m), torch.randn(5, device=m), jacobians=True),
+        *G.project_points(T, k, p, jacobians=True),
+        *G.project_inverse_depth(T, T, k, k, uv, torch.randn(5, device=m), jacobians=True),
     ]  # fmt: skip
     assert all(o.device.type == "meta" for o in outs)
 
@@ -683,9 +696,15 @@ def test_no_hard_coded_device():
         (lambda: G.so3_exp(torch.zeros(4)), r"phi must have shape \(\.\.\., 3\), got \(4,\)"),
         (lambda: G.so3_log(torch.zeros(2, 3)), r"q must have shape \(\.\.\., 4\)"),
         (lambda: G.so3_compose(torch.zeros(4), torch.zeros(3)), r"b must have shape \(\.\.\., 4\)"),
-        (lambda: G.so3_from_matrix(torch.zeros(3, 4)), r"R must have shape \(\.\.\., 3, 3\), got \(3, 4\)"),
+        (
+            lambda: G.so3_from_matrix(torch.zeros(3, 4)),
+            r"R must have shape \(\.\.\., 3, 3\), got \(3, 4\)",
+        ),
         (lambda: G.se3_exp(torch.zeros(7)), r"xi must have shape \(\.\.\., 6\)"),
-        (lambda: G.se3_act(torch.zeros(7), torch.zeros(4)), r"points must have shape \(\.\.\., 3\)"),
+        (
+            lambda: G.se3_act(torch.zeros(7), torch.zeros(4)),
+            r"points must have shape \(\.\.\., 3\)",
+        ),
         (lambda: G.se3_from_matrix(torch.zeros(3, 3)), r"T must have shape \(\.\.\., 4, 4\)"),
         (lambda: G.sim3_log(torch.zeros(7)), r"pose must have shape \(\.\.\., 8\)"),
         (lambda: G.sim3_left_jacobian(torch.zeros(6)), r"zeta must have shape \(\.\.\., 7\)"),
@@ -695,7 +714,7 @@ def test_no_hard_coded_device():
         ),
         (
             lambda: G.project_inverse_depth(
-                torch.zeros(7), torch.zeros(7), torch.zeros(4), torch.zeros(4), torch.zeros(3), torch.zeros(())
+                *[torch.zeros(n) for n in (7, 7, 4, 4, 3)], torch.zeros(())
             ),
             r"host_pixels must have shape \(\.\.\., 2\)",
         ),

@@ -232,3 +232,51 @@ pub fn split_rows<'py>(
     }
     Ok(arrays)
 }
+
+/// Validates a 1-D int64 index array of length `len` (when given) with values in `0..bound`.
+pub fn index_array(
+    obj: &Bound<'_, PyAny>,
+    name: &str,
+    len: Option<usize>,
+    bound: usize,
+) -> PyResult<Vec<usize>> {
+    let py = obj.py();
+    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
+        let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of int64, got {ty}"))
+    })?;
+    if !arr.dtype().is_equiv_to(&dtype::<i64>(py)) {
+        return Err(PyTypeError::new_err(format!(
+            "{name} must have dtype int64, got {}",
+            arr.dtype()
+        )));
+    }
+    let shape = arr.shape().to_vec();
+    if shape.len() != 1 || len.is_some_and(|l| shape[0] != l) {
+        let expected = len.map_or("(N,)".to_string(), |l| format!("({l},)"));
+        return Err(PyValueError::new_err(format!(
+            "{name} must have shape {expected}, got {}",
+            shape_text(&shape)
+        )));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
+        )));
+    }
+    let typed = arr.cast::<numpy::PyArray1<i64>>()?;
+    let view = typed.try_readonly()?;
+    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
+    data.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if v < 0 || v as u64 >= bound as u64 {
+                Err(PyValueError::new_err(format!(
+                    "{name} must hold indices in [0, {bound}); entry {i} is {v}"
+                )))
+            } else {
+                Ok(v as usize)
+            }
+        })
+        .collect()
+}

@@ -174,22 +174,49 @@ class Camera:
             scale = np.where(r > 1e-12, theta_d / r, 1.0)
         return xy * scale[:, None]
 
-    def undistort(self, xy_distorted: np.ndarray) -> np.ndarray:
-        """Invert :meth:`distort` for (N, 2) distorted normalised coordinates (OpenCV's
-        iterative solvers)."""
-        import cv2
-
-        pts = np.asarray(xy_distorted, dtype=np.float64).reshape(-1, 1, 2)
+    def undistort(self, xy_distorted: np.ndarray, iterations: int = 30) -> np.ndarray:
+        """Invert :meth:`distort` for (N, 2) distorted normalised coordinates (Newton's
+        method, to ~1e-12 within the model's invertible range)."""
+        xd = np.asarray(xy_distorted, dtype=np.float64).reshape(-1, 2)
         if self.distortion_model == "none":
-            return pts.reshape(-1, 2).copy()
-        eye = np.eye(3)
-        if self.distortion_model == "radtan":
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-            out = cv2.undistortPointsIter(pts, eye, np.array(self.distortion), None, None, crit)
-        else:
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-            out = cv2.fisheye.undistortPoints(pts, eye, np.array(self.distortion), criteria=crit)
-        return out.reshape(-1, 2)
+            return xd.copy()
+        d = self.distortion
+        if self.distortion_model == "equidistant":
+            k1, k2, k3, k4 = d
+            theta_d = np.linalg.norm(xd, axis=1)
+            th = theta_d.copy()
+            for _ in range(iterations):
+                t2 = th * th
+                f = th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d
+                df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+                step = f / df
+                th = th - step
+                if np.max(np.abs(step), initial=0.0) < 1e-15:
+                    break
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(theta_d > 1e-12, np.tan(th) / theta_d, 1.0)
+            return xd * scale[:, None]
+        k1, k2, p1, p2 = d[:4]
+        k3 = d[4] if len(d) > 4 else 0.0
+        xy = xd.copy()
+        for _ in range(iterations):
+            x, y = xy[:, 0], xy[:, 1]
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dr = k1 + r2 * (2 * k2 + r2 * 3 * k3)  # d radial / d r2
+            fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd[:, 0]
+            fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xd[:, 1]
+            a = radial + 2 * x * x * dr + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
+            c = radial + 2 * y * y * dr + 6 * p1 * y + 2 * p2 * x
+            det = a * c - b * b
+            sx = (c * fx - b * fy) / det
+            sy = (a * fy - b * fx) / det
+            xy[:, 0] -= sx
+            xy[:, 1] -= sy
+            if max(np.max(np.abs(sx), initial=0.0), np.max(np.abs(sy), initial=0.0)) < 1e-15:
+                break
+        return xy
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of camera-frame points (N, 3) (``Z > 0``), with distortion."""

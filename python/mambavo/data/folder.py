@@ -12,8 +12,8 @@ from ..eval.io import read_table
 from ..eval.trajectory import Trajectory
 from ..eval.transforms import orthonormalize
 from .camera import Camera
-from .sequence import (IMAGE_SUFFIXES, SequenceReader, find_calibration, image_size,
-                       natural_key)
+from .sequence import (IMAGE_SUFFIXES, SequenceReader, check_increasing, find_calibration,
+                       image_size, natural_key)
 
 __all__ = ["ImageFolderSequence", "VideoSequence", "read_pose_rows", "VIDEO_SUFFIXES",
            "image_files"]
@@ -73,7 +73,8 @@ def _unique(dirs: List[Path]) -> List[Path]:
 
 def _timestamps(path: Optional[Path], n: int, fps: Optional[float], source: str) -> np.ndarray:
     if path is not None:
-        t, _ = read_table(path, ncols=1, what="timestamp line")
+        t, lines = read_table(path, ncols=1, what="timestamp line")
+        check_increasing(path, t[:, 0], lines)
         if len(t) != n:
             raise ValueError(f"{path}: {len(t)} timestamps for {n} frames in {source}")
         return t[:, 0]
@@ -128,7 +129,7 @@ class ImageFolderSequence(SequenceReader):
                                  f"{img_dir}")
             gt = Trajectory(gt.matrices, stamps, gt.name)
         self._setup(images=images, timestamps=stamps, camera=camera, ground_truth=gt,
-                    frame_poses=None if gt is None else gt.poses)
+                    per_frame_gt=True)
 
 
 class VideoSequence(SequenceReader):
@@ -184,7 +185,7 @@ class VideoSequence(SequenceReader):
             gt = Trajectory(gt.matrices, stamps, gt.name)
         self._frame_ids = np.arange(n)[self._slice]
         self._setup(images=[video] * n, timestamps=stamps, camera=camera, ground_truth=gt,
-                    frame_poses=None if gt is None else gt.poses, check_files=False)
+                    per_frame_gt=True, check_files=False)
 
     def _read_image(self, i: int) -> np.ndarray:
         import cv2

@@ -10,7 +10,8 @@ import numpy as np
 from ..eval.io import read_kitti, read_table
 from ..eval.trajectory import Trajectory
 from .camera import Camera
-from .sequence import SequenceReader, image_size, natural_key, IMAGE_SUFFIXES
+from .sequence import (IMAGE_SUFFIXES, SequenceReader, check_increasing, image_size,
+                       natural_key)
 
 __all__ = ["KITTISequence", "read_kitti_calib", "kitti_sequence_dir"]
 
@@ -99,8 +100,12 @@ class KITTISequence(SequenceReader):
             raise ValueError(f"{img_dir}: no images")
         times = seq / "times.txt"
         if times.is_file():
-            t, _ = read_table(times, ncols=1, what="times.txt line")
+            t, lines = read_table(times, ncols=1, what="times.txt line")
             stamps = t[:, 0]
+            check_increasing(times, stamps, lines)
+            if len(stamps) != len(images):
+                raise ValueError(f"{times}: {len(stamps)} timestamps for {len(images)} images "
+                                 f"in {img_dir}")
         else:
             stamps = np.arange(len(images), dtype=np.float64) * 0.1  # KITTI runs at 10 Hz
         calib_path = seq / "calib.txt"
@@ -127,8 +132,6 @@ class KITTISequence(SequenceReader):
                 gt = Trajectory(gt.matrices @ offset, None, gt.name)
         elif poses is not None:
             raise FileNotFoundError(f"{pose_file}: pose file not found")
-        if gt is not None:
-            gt = Trajectory(gt.matrices, stamps, gt.name)
         self._setup(images=images, timestamps=stamps, camera=camera, ground_truth=gt,
-                    frame_poses=None if gt is None else gt.poses,
+                    per_frame_gt=True,
                     timestamp_source=str(times) if times.is_file() else "")

@@ -110,12 +110,14 @@ class SequenceReader:
                ground_truth: Optional[Trajectory] = None,
                frame_poses: Optional[np.ndarray] = None,
                depths: Optional[List[Optional[Path]]] = None, depth_scale: float = 1.0,
-               check_files: bool = True, timestamp_source: str = "") -> None:
+               check_files: bool = True, timestamp_source: str = "",
+               per_frame_gt: bool = False) -> None:
         """Store the per-frame lists (then cut by start/stop/stride).
 
-        ``frame_poses`` (N, 7) gives per-frame ground truth (NaN rows: unknown); when it
-        is None and ``ground_truth`` has timestamps, frames get the nearest ground-truth
-        pose within 0.01 s (evo's association rule).
+        ``per_frame_gt``: ``ground_truth`` has one pose per image (KITTI, TartanAir, ...):
+        it gives the frame poses and follows the sub-range. Otherwise frames get the
+        nearest ground-truth pose within 0.01 s (evo's association rule), or the given
+        ``frame_poses`` (N, 7; NaN rows: unknown).
         """
         n = len(images)
         ts = np.asarray(timestamps, dtype=np.float64).reshape(-1)
@@ -133,7 +135,12 @@ class SequenceReader:
             for p in images:
                 if not p.is_file():
                     raise FileNotFoundError(f"{p}: image not found")
-        if frame_poses is None and ground_truth is not None and \
+        if per_frame_gt and ground_truth is not None:
+            if len(ground_truth) != n:
+                raise ValueError(f"{ground_truth.name or self.path}: {len(ground_truth)} "
+                                 f"ground-truth poses for {n} images")
+            frame_poses = ground_truth.poses
+        elif frame_poses is None and ground_truth is not None and \
                 ground_truth.timestamps is not None:
             frame_poses = np.full((n, 7), np.nan)
             i_f, i_g = match_timestamps(ts, ground_truth.timestamps, 0.01)
@@ -150,8 +157,8 @@ class SequenceReader:
         self._depths = None if depths is None else [depths[i] for i in idx]
         self._depth_scale = depth_scale
         self._frame_poses = None if frame_poses is None else np.asarray(frame_poses)[idx]
-        if ground_truth is not None and ground_truth.timestamps is None:
-            # Per-frame ground truth without times (KITTI poses): it follows the frames.
+        if ground_truth is not None and (per_frame_gt or ground_truth.timestamps is None):
+            # Per-frame ground truth follows the frames and takes their timestamps.
             ground_truth = Trajectory(ground_truth.matrices[idx], self._timestamps,
                                       ground_truth.name)
         self._ground_truth = ground_truth
@@ -215,7 +222,9 @@ class SequenceReader:
                      depth=depth, pose=pose, path=str(self._images[i]))
 
     def __repr__(self) -> str:
-        c = self.camera
+        c = getattr(self, "camera", None)
+        if c is None:  # construction failed part-way
+            return f"<{type(self).__name__} {str(self.path)!r}>"
         return (f"<{type(self).__name__} {str(self.path)!r}: {len(self)} frames, "
                 f"{c.width}x{c.height}, gt={'yes' if self._ground_truth else 'no'}>")
 

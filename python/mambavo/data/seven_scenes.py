@@ -85,7 +85,7 @@ class SevenScenesSequence(SequenceReader):
                              "the colour camera is nearer 525-540 px)")
         camera = self._override_camera(default, size)
         self._setup(images=images, timestamps=stamps, camera=camera, ground_truth=gt,
-                    frame_poses=None if gt is None else gt.poses, depths=depths,
+                    per_frame_gt=True, depths=depths,
                     depth_scale=1000.0)
 
     def _read_depth(self, path: Path) -> np.ndarray:

@@ -147,9 +147,10 @@ def _texture(rng: np.random.Generator, kind: str, size: int) -> np.ndarray:
     fine = _fbm(rng, size, base=32, octaves=4)
     c = _palette(rng, 3)
     if kind == "noise":
-        a = np.clip((noise - 0.5) * 2.5 + 0.5, 0, 1)
+        grain = _fbm(rng, size, base=64, octaves=3)
+        a = np.clip((0.6 * noise + 0.4 * fine - 0.5) * 3.0 + 0.5, 0, 1)
         img = c[0] * a[..., None] + c[1] * (1 - a[..., None])
-        img *= (0.8 + 0.4 * fine)[..., None]
+        img *= (0.6 + 0.8 * grain)[..., None]
     elif kind == "bricks":
         rows = int(rng.choice([8, 16]))
         cols = rows // 2
@@ -239,28 +240,42 @@ def make_textures(seed: int, count: int = 8, size: int = 512,
 
 
 class _Atlas:
-    """All textures and their mip levels packed as RGBA uint32 texels in one array."""
+    """All textures and their mip levels in one RGB image, for a single ``cv2.remap``.
 
-    def __init__(self, textures: Sequence[np.ndarray]):
+    Texture ``k`` occupies a column of tiles, level 0 on top and each smaller level below;
+    every tile has a one-texel border copied from the opposite edge (wrap-around), so
+    bilinear filtering stays seamless across the tiling.
+    """
+
+    def __init__(self, textures: Sequence[np.ndarray], columns: int = 4):
         import cv2
 
         size = textures[0].shape[0]
         self.size = size
         self.log2 = int(np.log2(size))
         self.levels = self.log2 - 2
-        chunks, base = [], np.zeros((len(textures), self.levels), dtype=np.int64)
-        offset = 0
+        cell_w = size + 2
+        cell_h = sum((size >> lvl) + 2 for lvl in range(self.levels))
+        rows = -(-len(textures) // columns)
+        self.image = np.zeros((rows * cell_h, columns * cell_w, 3), np.uint8)
+        self.x0 = np.zeros(len(textures))  # tile origin (inside the border) per texture
+        self.y0 = np.zeros(len(textures))
         for k, tex in enumerate(textures):
             img = np.clip(np.round(tex * 255.0), 0, 255).astype(np.uint8)
+            x, y = (k % columns) * cell_w, (k // columns) * cell_h
+            self.x0[k], self.y0[k] = x + 1, y + 1
             for lvl in range(self.levels):
-                rgba = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], 2)
-                chunks.append(np.ascontiguousarray(rgba).view(np.uint32).reshape(-1))
-                base[k, lvl] = offset
-                offset += img.shape[0] * img.shape[1]
-                img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2),
-                                 interpolation=cv2.INTER_AREA)
-        self.texels = np.concatenate(chunks)
-        self.base = base.reshape(-1)  # index: texture * levels + level
+                n = img.shape[0]
+                self.image[y:y + n + 2, x:x + n + 2] = np.pad(img, ((1, 1), (1, 1), (0, 0)),
+                                                              mode="wrap")
+                y += n + 2
+                img = cv2.resize(img, (n // 2, n // 2), interpolation=cv2.INTER_AREA)
+
+    def level_offset(self, lvl: np.ndarray) -> np.ndarray:
+        """Row offset (float32) of level ``lvl`` (int array) below level 0 of a column:
+        sum_{m<l} (S / 2^m + 2) = 2 S (1 - 2^-l) + 2 l."""
+        two_s = np.float32(2 * self.size)
+        return two_s - np.ldexp(two_s, -lvl) + np.float32(2) * lvl.astype(np.float32)
 
 
 # --- the scene ---------------------------------------------------------------------------------
@@ -321,15 +336,16 @@ class Scene:
         self.face_texture = tex_id
         self.face_density = dens
         self.face_shade = shade.astype(np.float32)
-        # cv2.LUT tables (1 x 256): 8 texture-coordinate coefficients, density, shade.
-        luts = np.zeros((10, 1, 256), np.float32)
+        # cv2.LUT tables (1 x 256): 8 texture-coordinate coefficients, density, shade,
+        # and the atlas tile origin of the face's texture.
+        luts = np.zeros((12, 1, 256), np.float32)
         luts[0:4, 0, :n_faces] = cu.T
         luts[4:8, 0, :n_faces] = cv.T
         luts[8, 0, :n_faces] = dens
         luts[9, 0, :n_faces] = self.face_shade
+        luts[10, 0, :n_faces] = self._atlas.x0[tex_id]
+        luts[11, 0, :n_faces] = self._atlas.y0[tex_id]
         self._luts = luts
-        self._base_lut = np.zeros((1, 256), np.int32)
-        self._base_lut[0, :n_faces] = self._atlas.base.reshape(-1, self._atlas.levels)[tex_id, 0]
 
     # --- construction ------------------------------------------------------------------
     @classmethod
@@ -506,26 +522,23 @@ class Scene:
             cv2.LUT(face, lut[6]) * pz + cv2.LUT(face, lut[7])
         atlas = self._atlas
         # Mip level: log2 of the pixel footprint in texels (distance * density / focal),
-        # rounded (the sqrt(2) factor), from the float exponent.
+        # rounded (the sqrt(2) factor), read from the float exponent.
         fp = t * _ray_norms(camera) * cv2.LUT(face, lut[8]) * np.float32(1.41421356 / camera.fx)
         lvl = np.clip(np.frexp(fp)[1] - 1, 0, atlas.levels - 1).astype(np.int32)
-        iu = u.astype(np.int32) >> lvl
-        iv = v.astype(np.int32) >> lvl
-        mask = np.int32(atlas.size - 1) >> lvl
-        # Levels of a texture are stored one after the other: level l starts after
-        # sum_{m<l} (S/2^m)^2 = (4 S^2 - (4 S^2 >> 2 l)) / 3 texels.
-        s4 = np.int32(4 * atlas.size * atlas.size)
-        idx = self._lut_base(face) + (s4 - (s4 >> (2 * lvl))) // 3 + \
-            ((iv & mask) << (np.int32(atlas.log2) - lvl)) + (iu & mask)
-        rgba = np.take(atlas.texels, idx.astype(np.intp)).view(np.uint8)
-        rgb = cv2.cvtColor(rgba.reshape(camera.height, camera.width, 4), cv2.COLOR_RGBA2RGB)
+        # Position inside the tile of that level: frac(u / (S 2^l)) * S / 2^l.
+        scale = np.ldexp(np.float32(1.0), -lvl)
+        inv_tile = scale * np.float32(1.0 / atlas.size)
+        qu = u * inv_tile
+        qv = v * inv_tile
+        tile = scale * np.float32(atlas.size)
+        # Texel centres are at +0.5: cv2.remap samples texel centres at integers.
+        map_x = cv2.LUT(face, lut[10]) + (qu - np.floor(qu)) * tile - np.float32(0.5)
+        map_y = cv2.LUT(face, lut[11]) + atlas.level_offset(lvl) + \
+            (qv - np.floor(qv)) * tile - np.float32(0.5)
+        rgb = cv2.remap(atlas.image, map_x, map_y, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
         shade = cv2.LUT(face, lut[9] * np.float32(gain))
         return cv2.multiply(rgb, cv2.merge([shade, shade, shade]), dtype=cv2.CV_8U)
-
-    def _lut_base(self, face: np.ndarray) -> np.ndarray:
-        import cv2
-
-        return cv2.LUT(face, self._base_lut)
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance of (N, 3) points to the nearest surface (negative outside the room)."""
@@ -626,13 +639,19 @@ def random_trajectory(scene: Scene, num_frames: int, *, seed: int, fps: float = 
             pos.append(nxt)
             if motion == "rotation":
                 if rng.random() < 0.15:
-                    turn_dir = -turn_dir
+                    turn_dir = -turn_dir  # rotation-heavy: keep turning, sometimes back
                 yaw.append(yaw[-1] + turn_dir * yaw_rate * spacing * rng.uniform(0.5, 1.5))
             else:
-                # Look roughly where the walk goes, with bounded turning rate.
+                # Look roughly where the walk goes, with bounded turning rate, preferring
+                # the candidate direction with the most open view.
                 want = (heading - yaw[-1] + np.pi) % (2 * np.pi) - np.pi
                 lim = yaw_rate * spacing
-                yaw.append(yaw[-1] + np.clip(0.6 * want + rng.normal(0, lim * 0.5), -lim, lim))
+                base = yaw[-1] + np.clip(0.6 * want + rng.normal(0, lim * 0.5), -lim, lim)
+                cands = base + np.array([0.0, -0.5, 0.5, -1.0, 1.0]) * lim
+                cands = cands[np.abs((cands - yaw[-1] + np.pi) % (2 * np.pi) - np.pi) <= lim]
+                dirs = np.stack([np.cos(cands), np.sin(cands), np.zeros_like(cands)])
+                view, _ = scene.raycast(nxt, dirs)
+                yaw.append(float(base if view[0] > 2.0 else cands[int(np.argmax(view))]))
         pos_c = np.array(pos)
         ang_c = np.stack([np.array(yaw),
                           np.clip(rng.normal(0, tilt, n_ctrl), -0.6, 0.6),

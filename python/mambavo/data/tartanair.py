@@ -78,7 +78,7 @@ class TartanAirSequence(SequenceReader):
         size = image_size(images[0])
         camera = self._override_camera(Camera(TARTANAIR_INTRINSICS, size[0], size[1]), size)
         self._setup(images=images, timestamps=stamps, camera=camera, ground_truth=gt,
-                    frame_poses=None if gt is None else gt.poses, depths=depths)
+                    per_frame_gt=True, depths=depths)
 
     def _read_depth(self, path: Path) -> np.ndarray:
         try:

@@ -67,10 +67,9 @@ class TUMRGBDSequence(SequenceReader):
         gt = None
         if (root / "groundtruth.txt").is_file():
             gt = read_tum(root / "groundtruth.txt")
-        size = image_size(images[0]) if images[0].is_file() else None
-        default = find_calibration([root], size=size) or tum_camera_for(root)
-        if default is None and size is not None:
-            default = Camera(TUM_DEFAULT, size[0], size[1])
+        size = image_size(images[0])
+        default = find_calibration([root], size=size) or tum_camera_for(root) or \
+            Camera(TUM_DEFAULT, size[0], size[1])
         camera = self._override_camera(default, size)
         self._setup(images=images, timestamps=stamps, camera=camera, ground_truth=gt,
                     depths=depths, depth_scale=TUM_DEPTH_SCALE, timestamp_source=str(rgb_list))

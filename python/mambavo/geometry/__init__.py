@@ -1,7 +1,8 @@
 """Differentiable torch Lie groups and projection, following docs/conventions.md.
 
 SO(3) ``[qx qy qz qw]``, SE(3) ``[t, q]`` (7), Sim(3) ``[t, q, s]`` (8); tangents translation
-first (se(3) ``[ρ, φ]``, sim(3) ``[ρ, φ, σ]``). The Rust twin is ``rust/lie.rs`` / ``rust/camera.rs``.
+first (se(3) ``[ρ, φ]``, sim(3) ``[ρ, φ, σ]``). The Rust twin is ``rust/lie.rs`` and
+``rust/camera.rs``.
 """
 
 from .projection import project_inverse_depth, project_points

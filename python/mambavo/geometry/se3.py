@@ -74,7 +74,7 @@ def se3_ad(xi: Tensor) -> Tensor:
 
 
 def se3_exp(xi: Tensor) -> Tensor:
-    """exp: ξ = [ρ, φ] (..., 6) -> pose (..., 7) = (exp(φ), V(φ) ρ), V = Jl_SO3(φ)."""
+    """exp: ξ = [ρ, φ] (..., 6) -> pose (..., 7) = [V(φ) ρ, exp(φ)], V = Jl_SO3(φ)."""
     check_vector(xi, 6, "xi")
     rho, phi = _split(xi)
     theta2 = (phi * phi).sum(-1, keepdim=True)
@@ -120,8 +120,8 @@ def se3_matrix(pose: Tensor) -> Tensor:
     """Homogeneous 4×4 matrix [[R, t], [0, 1]] (..., 4, 4)."""
     check_vector(pose, 7, "pose")
     top = torch.cat([so3_matrix(pose[..., 3:7]), pose[..., :3].unsqueeze(-1)], dim=-1)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1.0
+    zero, one = torch.zeros_like(top[..., :1, :3]), torch.ones_like(top[..., :1, :1])
+    bottom = torch.cat([zero, one], dim=-1)
     return torch.cat([top, bottom], dim=-2)
 
 

@@ -17,8 +17,8 @@ from torch import Tensor
 from ._common import blocks, check_vector, cross, eye_like
 from .so3 import _rotate, so3_compose, so3_exp, so3_hat, so3_inverse, so3_log, so3_matrix
 
-# W's A and B use their θ-series below this angle (as rust/lie.rs); the 11 terms kept reach
-# 0.25^11/23! ≈ 1e-29 there, and above it the closed forms lose at most ~eps/0.25 to cancellation.
+# W's A and B use their θ-series below θ = 0.5 (as rust/lie.rs): the first term dropped is
+# ≤ 0.25¹¹/24! ≈ 4e-31 relative, and above it the closed forms lose at most ~eps/θ² to cancellation.
 _W_SERIES_ANGLE_SQ = 0.25
 _W_TERMS = 11
 _N_MOMENTS = 2 * _W_TERMS + 1  # h_0 … h_22
@@ -107,12 +107,13 @@ def sim3_ad(zeta: Tensor) -> Tensor:
     check_vector(zeta, 7, "zeta")
     rho, phi, sigma = _split(zeta)
     P = so3_hat(phi)
+    sI = sigma[..., None] * eye_like(zeta, 3, zeta.shape[:-1])
     Z = torch.zeros_like(P)
     z_col = torch.zeros_like(P[..., :1])
     z_row = torch.zeros_like(P[..., :1, :])
     return blocks(
         [
-            [P + sigma[..., None] * eye_like(zeta, 3, zeta.shape[:-1]), so3_hat(rho), -rho[..., None]],
+            [P + sI, so3_hat(rho), -rho[..., None]],
             [Z, P, z_col],
             [z_row, z_row, torch.zeros_like(z_row[..., :1])],
         ]
@@ -120,7 +121,7 @@ def sim3_ad(zeta: Tensor) -> Tensor:
 
 
 def sim3_exp(zeta: Tensor) -> Tensor:
-    """exp: ζ = [ρ, φ, σ] (..., 7) -> pose (..., 8) = (exp(φ), W(σ, φ) ρ, e^σ)."""
+    """exp: ζ = [ρ, φ, σ] (..., 7) -> pose (..., 8) = [W(σ, φ) ρ, exp(φ), e^σ]."""
     check_vector(zeta, 7, "zeta")
     rho, phi, sigma = _split(zeta)
     C, A, B = _w_coefficients(sigma, (phi * phi).sum(-1, keepdim=True))
@@ -132,7 +133,8 @@ def sim3_exp(zeta: Tensor) -> Tensor:
 def _w_matrix(sigma: Tensor, phi: Tensor) -> Tensor:
     C, A, B = _w_coefficients(sigma, (phi * phi).sum(-1, keepdim=True))
     P = so3_hat(phi)
-    return C[..., None] * eye_like(phi, 3, phi.shape[:-1]) + A[..., None] * P + B[..., None] * (P @ P)
+    eye = eye_like(phi, 3, phi.shape[:-1])
+    return C[..., None] * eye + A[..., None] * P + B[..., None] * (P @ P)
 
 
 def sim3_log(pose: Tensor) -> Tensor:
@@ -177,8 +179,8 @@ def sim3_matrix(pose: Tensor) -> Tensor:
     check_vector(pose, 8, "pose")
     sR = pose[..., 7:8, None] * so3_matrix(pose[..., 3:7])
     top = torch.cat([sR, pose[..., :3].unsqueeze(-1)], dim=-1)
-    bottom = torch.zeros_like(top[..., :1, :])
-    bottom[..., 0, 3] = 1.0
+    zero, one = torch.zeros_like(top[..., :1, :3]), torch.ones_like(top[..., :1, :1])
+    bottom = torch.cat([zero, one], dim=-1)
     return torch.cat([top, bottom], dim=-2)
 
 

@@ -87,7 +87,10 @@ def so3_vee(omega: Tensor) -> Tensor:
 
 
 def so3_exp(phi: Tensor) -> Tensor:
-    """exp: φ (..., 3) -> q (..., 4) = [sin(θ/2) φ/θ, cos(θ/2)]; qw < 0 for θ > π (not canonicalised)."""
+    """exp: φ (..., 3) -> q (..., 4) = [sin(θ/2) φ/θ, cos(θ/2)].
+
+    Not canonicalised: qw = cos(θ/2) < 0 for θ > π.
+    """
     check_vector(phi, 3, "phi")
     theta2 = (phi * phi).sum(-1, keepdim=True)
     k = angle_coefficient(theta2, _SIN_HALF_OVER, lambda t, t2: torch.sin(0.5 * t) / t)

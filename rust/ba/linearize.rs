@@ -1,0 +1,123 @@
+//! Residuals, masks, robust weights and analytic Jacobians of every edge (rayon, per edge).
+
+use super::problem::{Edge, Options, Points, Problem};
+use crate::camera::{project_inverse_depth, project_point};
+use crate::lie::SE3;
+use nalgebra::{SMatrix, Vector2};
+use rayon::prelude::*;
+
+pub type Mat2x6 = SMatrix<f64, 2, 6>;
+
+/// The linearisation of one edge. `d_point` holds 2×D values (D = 1 or 3), row-major.
+#[derive(Clone, Copy, Debug)]
+pub struct EdgeLin {
+    pub active: bool,
+    pub residual: Vector2<f64>,
+    /// Information weights times the robust (Huber) factor: the IRLS weights.
+    pub w: Vector2<f64>,
+    pub robust: f64,
+    /// Robustified cost of this edge, ½ρ(s) with s = Σ w r².
+    pub cost: f64,
+    pub d_host: Mat2x6,
+    pub d_target: Mat2x6,
+    pub d_point: [f64; 6],
+    /// Pose indices (host, target); host == target for world points.
+    pub host: usize,
+    pub target: usize,
+}
+
+impl EdgeLin {
+    /// The poses this edge depends on with their Jacobians: (target) for world points,
+    /// (target, host) for inverse depth.
+    pub fn pose_jacobians(&self) -> impl Iterator<Item = (usize, &Mat2x6)> {
+        let both = self.host != self.target;
+        std::iter::once((self.target, &self.d_target))
+            .chain(both.then_some((self.host, &self.d_host)))
+    }
+}
+
+/// Huber on the whitened squared norm s: returns (ρ(s), ρ'(s)).
+fn huber(s: f64, delta: f64) -> (f64, f64) {
+    let r = s.sqrt();
+    if r <= delta {
+        (s, 1.0)
+    } else {
+        (2.0 * delta * r - delta * delta, delta / r)
+    }
+}
+
+/// Masking rules (documented in the README):
+/// 1. the point is at or behind `min_depth` in the observing camera (for inverse depth also
+///    the host's own ρ ≤ 0 or a non-positive homogeneous depth), or projects to a non-finite
+///    pixel;
+/// 2. an inverse-depth edge observed in its own host frame (it carries no information);
+/// 3. the residual norm exceeds `max_residual`.
+pub fn linearize_edge(problem_poses: &[SE3], problem: &Problem, points: &Points, e: &Edge, opts: &Options) -> EdgeLin {
+    let k = &problem.intrinsics[e.frame];
+    let mut lin = EdgeLin {
+        active: false,
+        residual: Vector2::zeros(),
+        w: Vector2::zeros(),
+        robust: 0.0,
+        cost: 0.0,
+        d_host: Mat2x6::zeros(),
+        d_target: Mat2x6::zeros(),
+        d_point: [0.0; 6],
+        host: e.frame,
+        target: e.frame,
+    };
+    let depth_ok;
+    match points {
+        Points::InverseDepth { host, pixel, inverse_depth } => {
+            let h = host[e.point];
+            let rho = inverse_depth[e.point];
+            lin.host = h;
+            let p = project_inverse_depth(
+                &problem_poses[h],
+                &problem_poses[e.frame],
+                &problem.intrinsics[h],
+                k,
+                &pixel[e.point],
+                rho,
+            );
+            lin.residual = p.pixel - e.target;
+            lin.d_host = p.d_host;
+            lin.d_target = p.d_target;
+            lin.d_point[0] = p.d_inverse_depth.x;
+            lin.d_point[1] = p.d_inverse_depth.y;
+            depth_ok = h != e.frame && rho > 0.0 && p.homogeneous_z > 0.0 && p.depth > opts.min_depth;
+        }
+        Points::World(x) => {
+            let p = project_point(&problem_poses[e.frame], k, &x[e.point]);
+            lin.residual = p.pixel - e.target;
+            lin.d_target = p.d_pose;
+            for r in 0..2 {
+                for c in 0..3 {
+                    lin.d_point[r * 3 + c] = p.d_point[(r, c)];
+                }
+            }
+            depth_ok = p.depth > opts.min_depth;
+        }
+    }
+    let finite = lin.residual.x.is_finite() && lin.residual.y.is_finite();
+    if !(depth_ok && finite) || lin.residual.norm() > opts.max_residual {
+        lin.residual = if finite { lin.residual } else { Vector2::zeros() };
+        return lin;
+    }
+    let s = e.weight.x * lin.residual.x.powi(2) + e.weight.y * lin.residual.y.powi(2);
+    let (rho_s, drho) = huber(s, e.huber);
+    lin.active = true;
+    lin.robust = drho;
+    lin.w = e.weight * drho;
+    lin.cost = 0.5 * rho_s;
+    lin
+}
+
+pub fn linearize_all(poses: &[SE3], problem: &Problem, points: &Points, opts: &Options) -> Vec<EdgeLin> {
+    problem.edges.par_iter().map(|e| linearize_edge(poses, problem, points, e, opts)).collect()
+}
+
+/// Total robust cost, summed in edge order (deterministic for any thread count).
+pub fn total_cost(lins: &[EdgeLin]) -> f64 {
+    lins.iter().map(|l| l.cost).sum()
+}
