@@ -12,7 +12,7 @@ from mambavo.data import (Camera, EuRoCSequence, ImageFolderSequence, KITTISeque
                           VideoSequence, detect_format, load_sequence, save_calibration)
 from mambavo.data.tartanair import ned_to_camera
 from mambavo.eval import Trajectory, write_tum
-from mambavo.eval.transforms import poses_to_matrices, quat_to_matrix
+from mambavo.eval.transforms import poses_to_matrices
 
 W, H = 64, 48
 

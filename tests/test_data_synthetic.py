@@ -64,7 +64,7 @@ def test_raycast_matches_brute_force(seq):
 def test_depth_is_z_depth_and_pose_is_camera_to_world():
     scene = Scene((-5, -3, 0), (5, 3, 3), [Box((3.0, 1.0, 1.5), (0.5, 0.5, 0.5))],
                   texture_size=64)
-    cam = Camera((100, 100, 79.5, 59.5), 160, 120)
+    cam = Camera((100, 100, 80.0, 60.0), 160, 120)
     T = pose([0, 0, 1.5], yaw=0.0)  # looking along +x; image right is world -y
     _, depth = scene.render(cam, T)
     # The far wall x = 5 is 5 m away along the optical axis for every pixel that sees it
@@ -72,17 +72,17 @@ def test_depth_is_z_depth_and_pose_is_camera_to_world():
     assert np.allclose(depth[40:80, 85:135], 5.0, atol=1e-5)
     # The box (world y = +1, i.e. to the left) hides part of the wall: its front face is
     # 2.5 m away, seen left of the image centre.
-    u = 79.5 + 100 * (-1.0 / 2.5)
+    u = 80.0 + 100 * (-1.0 / 2.5)
     assert depth[60, int(round(u))] == pytest.approx(2.5, abs=1e-5)
     assert depth[60, 130] == pytest.approx(5.0, abs=1e-5)
-    assert depth[60, 159] == pytest.approx(3.0 / ((159 - 79.5) / 100), rel=1e-5)  # side wall
+    assert depth[60, 159] == pytest.approx(3.0 / ((159 - 80.0) / 100), rel=1e-5)  # side wall
     # Turned to look along +y (yaw 90 degrees): the wall y = 3 is 3 m away.
     _, depth2 = scene.render(cam, pose([0, 0, 1.5], yaw=np.pi / 2))
     assert np.allclose(depth2[55:65, 70:90], 3.0, atol=1e-5)
-    # Pitch up by 30 degrees: the centre ray goes up and meets the ceiling z = 3 at
-    # 1.5 / sin(30) = 3 m along the ray, i.e. z-depth 3 m.
+    # Pitched up by 30 degrees: the optical axis meets the ceiling z = 3 after
+    # 1.5 / sin(30) = 3 m (at y = 2.6 < 3); on the axis z-depth equals that distance.
     _, depth3 = scene.render(cam, pose([0, 0, 1.5], yaw=np.pi / 2, pitch=np.radians(30)))
-    assert depth3[59, 79] == pytest.approx(min(3.0, 3 / np.cos(np.radians(30))), abs=1e-3)
+    assert depth3[60, 80] == pytest.approx(3.0, abs=1e-5)
 
 
 def test_determinism(seq):
@@ -156,9 +156,9 @@ def test_occluded_pixels_are_flagged():
         assert reference_depth(scene, T1[:3, 3], x - T1[:3, 3]) == pytest.approx(1.0, rel=1e-9)
 
 
-def warp_similarity(seq, i, j, mats, euclidean=False):
-    """Correlation of I_i with I_j warped into frame i, computed only from public outputs:
-    depth, [t q] poses, K."""
+def warp_error(seq, i, j, mats, euclidean=False):
+    """Mean |I_i - I_j(warp)| (grey levels) with the warp computed only from public outputs:
+    depth, [t q] poses and K, read as documented (or wrongly, to show the difference)."""
     cam = seq.camera
     fi, fj = seq[i], seq[j]
     h, w = cam.height, cam.width
@@ -171,25 +171,19 @@ def warp_similarity(seq, i, j, mats, euclidean=False):
     xj = np.einsum("ab,bhw->ahw", T[:3, :3], x) + T[:3, 3, None, None]
     mu = (cam.fx * xj[0] / xj[2] + cam.cx).astype(np.float32)
     mv = (cam.fy * xj[1] / xj[2] + cam.cy).astype(np.float32)
-    warped = cv2.remap(fj.image, mu, mv, cv2.INTER_LINEAR, borderValue=0)
-    c = seq.correspondences(i, j)
-    edges = cv2.dilate((cv2.Canny((fi.depth * 50).astype(np.uint8), 5, 10) > 0)
-                       .astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    ok = c.valid & ~edges
-    # High-pass (image minus its blur): texture detail, not the smooth colour fields.
-    def hp(im):
-        g = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        return g - cv2.GaussianBlur(g, (0, 0), 2.0)
-
-    return float(np.corrcoef(hp(warped)[ok], hp(fi.image)[ok])[0, 1])
+    warped = cv2.remap(fj.image, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    ok = seq.correspondences(i, j).valid
+    diff = np.abs(warped.astype(int) - fi.image.astype(int)).mean(-1)
+    return float(diff[ok].mean())
 
 
 def test_poses_and_depth_follow_the_conventions(seq):
     mats = poses_to_matrices(seq.ground_truth.poses)  # through the [tx ty tz qx qy qz qw] rows
     for i, j in [(12, 15), (20, 24)]:
-        assert warp_similarity(seq, i, j, mats) > 0.8
-        assert warp_similarity(seq, i, j, se3_inverse(mats)) < 0.3  # read as T_cw: wrong
-        assert warp_similarity(seq, i, j, mats, euclidean=True) < 0.5  # ray length: wrong
+        good = warp_error(seq, i, j, mats)
+        assert good < 2.5  # brightness constancy holds up to resampling and edges
+        assert warp_error(seq, i, j, se3_inverse(mats)) > 3 * good  # read as T_cw: wrong
+        assert warp_error(seq, i, j, mats, euclidean=True) > 1.3 * good  # ray length: wrong
 
 
 def test_write_tum_round_trip(tmp_path, seq):
@@ -275,3 +269,24 @@ def test_effects(seq):
     f = seq[3]
     assert f.image.shape == (120, 160, 3) and f.depth.dtype == np.float32
     assert f.timestamp == pytest.approx(3 / 30) and len(seq) == 40 and seq.has_depth
+
+
+def test_window_culling_is_exact():
+    """Rendering culls boxes to screen windows; it must equal casting every ray at every
+    box, also for cameras close to boxes (corners behind the camera plane)."""
+    from mambavo.data.synthetic import _camera_rays
+
+    scene = Scene.random(4, "boxes", texture_size=64)
+    cam = Camera((120, 120, 79.5, 59.5), 160, 120)
+    rng = np.random.default_rng(0)
+    checked = 0
+    while checked < 25:
+        p = rng.uniform(scene.lo + 0.2, scene.hi - 0.2)
+        if scene.clearance(p[None])[0] < 0.05:
+            continue
+        T = pose(p, rng.uniform(-np.pi, np.pi), rng.uniform(-0.8, 0.8), rng.uniform(-0.5, 0.5))
+        _, depth = scene.render(cam, T)
+        rays = _camera_rays(cam, np.float32).reshape(3, -1)
+        full, _ = scene.raycast(p, (T[:3, :3].astype(np.float32) @ rays))
+        assert np.array_equal(depth.reshape(-1), full)
+        checked += 1

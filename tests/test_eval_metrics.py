@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from mambavo.eval import ErrorStats, Trajectory, align_trajectory, ate, rpe
-from mambavo.eval.transforms import poses_to_matrices, quat_to_matrix
+from mambavo.eval.transforms import quat_to_matrix
 
 
 def smooth_traj(n=200, seed=0, stamps=True):

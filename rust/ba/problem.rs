@@ -166,7 +166,7 @@ impl Problem {
             ));
         }
         for (i, k) in self.intrinsics.iter().enumerate() {
-            if !(k.fx > 0.0 && k.fy > 0.0) || ![k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite()) {
+            if !(k.fx > 0.0 && k.fy > 0.0 && [k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite())) {
                 return Err(Error::invalid("intrinsics", format!("fx, fy > 0 and finite (row {i})")));
             }
         }

@@ -35,7 +35,8 @@ impl Csr {
     pub fn row(&self, i: usize) -> &[usize] {
         &self.items[self.offsets[i]..self.offsets[i + 1]]
     }
-    pub fn len(&self) -> usize {
+    /// Number of rows.
+    pub fn rows(&self) -> usize {
         self.offsets.len() - 1
     }
 }
@@ -151,7 +152,7 @@ pub fn point_systems<const D: usize>(
     lambda: f64,
     abs_damping: f64,
 ) -> Vec<PointSystem<D>> {
-    (0..st.point_edges.len())
+    (0..st.point_edges.rows())
         .into_par_iter()
         .map(|k| {
             let slots = st.point_slots.row(k);

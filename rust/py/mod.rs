@@ -1,11 +1,14 @@
 //! Thin pyo3 bindings: validated numpy in, numpy out, the GIL released around the work.
 //! No algorithm lives here.
 
+mod ba;
 mod lie;
 pub mod validate;
 
 use pyo3::prelude::*;
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    lie::register(m)
+    lie::register(m)?;
+    ba::register(m)?;
+    Ok(())
 }

@@ -11,7 +11,6 @@ import numpy as np
 from ..eval.io import read_table
 from ..eval.trajectory import Trajectory
 from ..eval.transforms import orthonormalize
-from .camera import Camera
 from .sequence import (IMAGE_SUFFIXES, SequenceReader, check_increasing, find_calibration,
                        image_size, natural_key)
 

@@ -48,6 +48,8 @@ MOTIONS = {
     "rotation": (0.12, 2.20, 0.50),
 }
 _BIG = np.float32(1e30)  # "no hit" depth; larger than any scene
+# Edges of a box whose corners are ordered by the sign bits (x, y, z) -> 4 x + 2 y + z.
+_BOX_EDGES = [(i, i | bit) for bit in (1, 2, 4) for i in range(8) if not i & bit]
 
 
 # --- geometry -------------------------------------------------------------------------------
@@ -446,8 +448,8 @@ class Scene:
     def raycast(self, origin: np.ndarray, dirs: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """First hits of rays ``origin + t dirs`` (``dirs``: (3, ...)), any dtype.
 
-        Returns ``(t, face)`` (face: uint8); with directions scaled to camera z = 1, ``t`` is z-depth.
-        ``origin`` must be inside the room and outside every box.
+        Returns ``(t, face)`` (face: uint8); with directions scaled to camera z = 1, ``t``
+        is z-depth. ``origin`` must be inside the room and outside every box.
         """
         d = np.asarray(dirs)
         o = np.asarray(origin, dtype=np.float64)
@@ -462,12 +464,33 @@ class Scene:
         return t, face
 
     def _box_window(self, k: int, R_cw: np.ndarray, t_cw: np.ndarray, camera: Camera):
-        """Pixel window (y0, y1, x0, x1) that can see box ``k``, or None."""
-        pc = self.boxes[k].corners() @ R_cw.T + t_cw
-        if np.any(pc[:, 2] <= 1e-3):
-            return 0, camera.height, 0, camera.width  # straddles the camera plane
-        u = camera.fx * pc[:, 0] / pc[:, 2] + camera.cx
-        v = camera.fy * pc[:, 1] / pc[:, 2] + camera.cy
+        """Pixel window (y0, y1, x0, x1) outside which no pixel sees box ``k``, or None.
+
+        The box is clipped at the plane ``z = eps``: every box point nearer than ``eps``
+        lies outside the image, because it is at least the camera's clearance ``c`` away
+        (``eps = c / sqrt(1 + tx^2 + ty^2)``, with ``tx, ty`` the image's half-extents in
+        normalised coordinates). The window bounds the projection of what is left.
+        """
+        box = self.boxes[k]
+        pc = box.corners() @ R_cw.T + t_cw
+        clearance = float(box.distance((-R_cw.T @ t_cw)[None])[0])
+        tx = max(camera.cx + 0.5, camera.width - 0.5 - camera.cx) / camera.fx
+        ty = max(camera.cy + 0.5, camera.height - 0.5 - camera.cy) / camera.fy
+        eps = 0.99 * clearance / np.sqrt(1.0 + tx * tx + ty * ty)
+        if eps <= 1e-9:
+            return 0, camera.height, 0, camera.width  # camera on the box: no culling
+        front = pc[:, 2] >= eps
+        if not front.any():
+            return None
+        pts = [pc[front]]
+        if not front.all():
+            for a, b in _BOX_EDGES:
+                if front[a] != front[b]:
+                    f = (eps - pc[a, 2]) / (pc[b, 2] - pc[a, 2])
+                    pts.append((pc[a] + f * (pc[b] - pc[a]))[None])
+        p = np.concatenate(pts)
+        u = camera.fx * p[:, 0] / p[:, 2] + camera.cx
+        v = camera.fy * p[:, 1] / p[:, 2] + camera.cy
         x0, x1 = max(0, int(np.floor(u.min()))), min(camera.width, int(np.ceil(u.max())) + 1)
         y0, y1 = max(0, int(np.floor(v.min()))), min(camera.height, int(np.ceil(v.max())) + 1)
         if x0 >= x1 or y0 >= y1:
@@ -521,10 +544,26 @@ class Scene:
         v = cv2.LUT(face, lut[4]) * px + cv2.LUT(face, lut[5]) * py + \
             cv2.LUT(face, lut[6]) * pz + cv2.LUT(face, lut[7])
         atlas = self._atlas
-        # Mip level: log2 of the pixel footprint in texels (distance * density / focal),
-        # rounded (the sqrt(2) factor), read from the float exponent.
-        fp = t * _ray_norms(camera) * cv2.LUT(face, lut[8]) * np.float32(1.41421356 / camera.fx)
-        lvl = np.clip(np.frexp(fp)[1] - 1, 0, atlas.levels - 1).astype(np.int32)
+        # Trilinear mip-mapping: the level is log2 of the pixel footprint in texels
+        # (distance * density / focal); the two nearest levels are blended, so a surface
+        # point looks the same whatever the viewing distance (no popping between levels).
+        fp = t * _ray_norms(camera) * cv2.LUT(face, lut[8]) * np.float32(1.0 / camera.fx)
+        lam = np.clip(np.log2(np.maximum(fp, np.float32(1e-6))), 0, atlas.levels - 1)
+        l0 = np.minimum(lam.astype(np.int32), atlas.levels - 2)
+        w1 = lam - l0.astype(np.float32)
+        x0, y0 = cv2.LUT(face, lut[10]), cv2.LUT(face, lut[11])
+        rgb0 = self._sample(u, v, l0, x0, y0)
+        rgb1 = self._sample(u, v, l0 + 1, x0, y0)
+        rgb = cv2.blendLinear(rgb0, rgb1, np.float32(1.0) - w1, w1)
+        shade = cv2.LUT(face, lut[9] * np.float32(gain))
+        return cv2.multiply(rgb, cv2.merge([shade, shade, shade]), dtype=cv2.CV_8U)
+
+    def _sample(self, u, v, lvl, x0, y0) -> np.ndarray:
+        """Bilinear texture lookup at mip level ``lvl`` (int array) for level-0 texel
+        coordinates ``u, v``; ``x0, y0``: tile origins of the faces' textures."""
+        import cv2
+
+        atlas = self._atlas
         # Position inside the tile of that level: frac(u / (S 2^l)) * S / 2^l.
         scale = np.ldexp(np.float32(1.0), -lvl)
         inv_tile = scale * np.float32(1.0 / atlas.size)
@@ -532,13 +571,10 @@ class Scene:
         qv = v * inv_tile
         tile = scale * np.float32(atlas.size)
         # Texel centres are at +0.5: cv2.remap samples texel centres at integers.
-        map_x = cv2.LUT(face, lut[10]) + (qu - np.floor(qu)) * tile - np.float32(0.5)
-        map_y = cv2.LUT(face, lut[11]) + atlas.level_offset(lvl) + \
-            (qv - np.floor(qv)) * tile - np.float32(0.5)
-        rgb = cv2.remap(atlas.image, map_x, map_y, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
-        shade = cv2.LUT(face, lut[9] * np.float32(gain))
-        return cv2.multiply(rgb, cv2.merge([shade, shade, shade]), dtype=cv2.CV_8U)
+        map_x = x0 + (qu - np.floor(qu)) * tile - np.float32(0.5)
+        map_y = y0 + atlas.level_offset(lvl) + (qv - np.floor(qv)) * tile - np.float32(0.5)
+        return cv2.remap(atlas.image, map_x, map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance of (N, 3) points to the nearest surface (negative outside the room)."""

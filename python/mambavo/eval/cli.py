@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Optional
 
 from .io import read_trajectory
@@ -70,7 +71,7 @@ def evaluate(gt_path: str, est_path: str, *, format: str = "auto", align: str = 
         from .plot import plot_evaluation
 
         plot_evaluation(a_t, plot, rpe_result=r_t,
-                        title=f"{est_path} vs {gt_path} (align {align})")
+                        title=f"{Path(est_path).name} vs {Path(gt_path).name} (align {align})")
         report["plot"] = str(plot)
     return report
 

@@ -90,7 +90,7 @@ def plot_evaluation(ate_result: APEResult, path: Union[str, "os.PathLike[str]"],
         ax_err.plot(tr, rpe_result.errors, color="tab:green", lw=0.8,
                     label=f"RPE (rmse {rpe_result.rmse:.4g} {rpe_result.unit})")
     ax_err.set_xlabel(t_label)
-    ax_err.set_ylabel("error")
+    ax_err.set_ylabel(f"translation error [{ate_result.unit}]" if ate_result.unit else "error")
     ax_err.legend(loc="best", fontsize=8)
     ax_err.set_title("error over time")
     if title:

@@ -1,0 +1,191 @@
+//! Binding of `ba::solve`: validated numpy in, a dict of numpy arrays out.
+
+use super::validate::{check_positive, check_unit_quaternions, float_rows, index_array, split_rows, to_numpy, to_py_err};
+use crate::ba::{self, Edge, LinearSolver, Options, Points, Problem};
+use crate::camera::Pinhole;
+use crate::lie::SE3;
+use nalgebra::{Vector2, Vector3};
+use numpy::IntoPyArray;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+fn rows_of(obj: &Bound<'_, PyAny>, name: &str, len: usize, expected: usize) -> PyResult<Vec<f64>> {
+    let r = float_rows(obj, name, &[len], false)?;
+    if r.n != expected {
+        return Err(PyValueError::new_err(format!("{name} must have {expected} rows, got {}", r.n)));
+    }
+    Ok(r.data)
+}
+
+/// bundle_adjust(poses_cw, intrinsics, n_fixed, edge_points, edge_frames, targets, weights,
+/// huber=None, *, inverse_depth=None, point_hosts=None, host_pixels=None, points=None, ...)
+/// -> dict. Exactly one point parameterisation must be given.
+#[pyfunction]
+#[pyo3(signature = (
+    poses_cw, intrinsics, n_fixed, edge_points, edge_frames, targets, weights, huber=None, *,
+    inverse_depth=None, point_hosts=None, host_pixels=None, points=None,
+    max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
+    min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false
+))]
+#[allow(clippy::too_many_arguments)]
+fn bundle_adjust<'py>(
+    py: Python<'py>,
+    poses_cw: &Bound<'py, PyAny>,
+    intrinsics: &Bound<'py, PyAny>,
+    n_fixed: usize,
+    edge_points: &Bound<'py, PyAny>,
+    edge_frames: &Bound<'py, PyAny>,
+    targets: &Bound<'py, PyAny>,
+    weights: &Bound<'py, PyAny>,
+    huber: Option<&Bound<'py, PyAny>>,
+    inverse_depth: Option<&Bound<'py, PyAny>>,
+    point_hosts: Option<&Bound<'py, PyAny>>,
+    host_pixels: Option<&Bound<'py, PyAny>>,
+    points: Option<&Bound<'py, PyAny>>,
+    max_iterations: usize,
+    initial_lambda: f64,
+    function_tolerance: f64,
+    step_tolerance: f64,
+    min_depth: f64,
+    max_residual: f64,
+    linear_solver: &str,
+    return_jacobians: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let poses = float_rows(poses_cw, "poses_cw", &[7], false)?;
+    check_unit_quaternions(&poses, "poses_cw", 3)?;
+    let n = poses.n;
+    let k = float_rows(intrinsics, "intrinsics", &[4], false)?;
+    if k.n != n {
+        return Err(PyValueError::new_err(format!("intrinsics must have one row per pose ({n}), got {}", k.n)));
+    }
+    check_positive(&k, "intrinsics", 0, "fx")?;
+    check_positive(&k, "intrinsics", 1, "fy")?;
+    let tg = float_rows(targets, "targets", &[2], false)?;
+    let n_edges = tg.n;
+    let w = rows_of(weights, "weights", 2, n_edges)?;
+    if let Some(i) = w.iter().position(|v| *v <= 0.0) {
+        return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w[i])));
+    }
+    let hub = match huber {
+        None => vec![f64::INFINITY; n_edges],
+        Some(h) => {
+            let r = float_rows(h, "huber", &[], false)?;
+            if r.n != n_edges {
+                return Err(PyValueError::new_err(format!("huber must have {n_edges} entries, got {}", r.n)));
+            }
+            r.data
+        }
+    };
+    let frames = index_array(edge_frames, "edge_frames", Some(n_edges), n)?;
+    for (name, v) in [("initial_lambda", initial_lambda), ("min_depth", min_depth)] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(PyValueError::new_err(format!("{name} must be finite and >= 0, got {v}")));
+        }
+    }
+    if max_residual.is_nan() || max_residual <= 0.0 {
+        return Err(PyValueError::new_err(format!("max_residual must be > 0, got {max_residual}")));
+    }
+    let solver = match linear_solver {
+        "auto" => LinearSolver::Auto,
+        "dense" => LinearSolver::Dense,
+        "sparse" => LinearSolver::Sparse,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "linear_solver must be 'auto', 'dense' or 'sparse', got {other:?}"
+            )))
+        }
+    };
+    let pts = match (inverse_depth, point_hosts, host_pixels, points) {
+        (Some(z), Some(hosts), Some(uv), None) => {
+            let z = float_rows(z, "inverse_depth", &[], false)?;
+            let m = z.n;
+            let hosts = index_array(hosts, "point_hosts", Some(m), n)?;
+            let uv = rows_of(uv, "host_pixels", 2, m)?;
+            Points::InverseDepth {
+                host: hosts,
+                pixel: uv.chunks(2).map(|c| Vector2::new(c[0], c[1])).collect(),
+                inverse_depth: z.data,
+            }
+        }
+        (None, None, None, Some(x)) => {
+            let x = float_rows(x, "points", &[3], false)?;
+            Points::World(x.data.chunks(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect())
+        }
+        _ => {
+            return Err(PyValueError::new_err(
+                "give either inverse_depth, point_hosts and host_pixels (anchored inverse depth) \
+                 or points (3-D world points), not both",
+            ))
+        }
+    };
+    let point_dim = if matches!(pts, Points::InverseDepth { .. }) { 1 } else { 3 };
+    let pt_idx = index_array(edge_points, "edge_points", Some(n_edges), pts.len())?;
+    let problem = Problem {
+        poses: poses.data.chunks(7).map(SE3::from_slice).collect(),
+        n_fixed,
+        intrinsics: k.data.chunks(4).map(Pinhole::from_slice).collect(),
+        points: pts,
+        edges: (0..n_edges)
+            .map(|i| Edge {
+                point: pt_idx[i],
+                frame: frames[i],
+                target: Vector2::new(tg.data[2 * i], tg.data[2 * i + 1]),
+                weight: Vector2::new(w[2 * i], w[2 * i + 1]),
+                huber: hub[i],
+            })
+            .collect(),
+    };
+    let opts = Options {
+        max_iterations,
+        initial_lambda,
+        function_tolerance,
+        step_tolerance,
+        min_depth,
+        max_residual,
+        linear_solver: solver,
+        return_jacobians,
+    };
+    let sol = py.detach(|| ba::solve(&problem, &opts)).map_err(to_py_err)?;
+
+    let out = PyDict::new(py);
+    let mut pose_data = vec![0.0; 7 * n];
+    for (p, o) in sol.poses.iter().zip(pose_data.chunks_mut(7)) {
+        p.write(o);
+    }
+    out.set_item("poses_cw", to_numpy(py, pose_data, vec![n, 7])?)?;
+    match &sol.points {
+        Points::InverseDepth { inverse_depth, .. } => {
+            out.set_item("inverse_depth", inverse_depth.clone().into_pyarray(py))?
+        }
+        Points::World(x) => {
+            let data: Vec<f64> = x.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+            out.set_item("points", to_numpy(py, data, vec![x.len(), 3])?)?
+        }
+    }
+    let res: Vec<f64> = sol.residuals.iter().flat_map(|r| [r.x, r.y]).collect();
+    out.set_item("residuals", to_numpy(py, res, vec![n_edges, 2])?)?;
+    out.set_item("active", sol.active.clone().into_pyarray(py))?;
+    out.set_item("robust_weight", sol.robust_weight.clone().into_pyarray(py))?;
+    out.set_item("initial_cost", sol.initial_cost)?;
+    out.set_item("final_cost", sol.final_cost)?;
+    out.set_item("iterations", sol.iterations)?;
+    out.set_item("status", sol.status.as_str())?;
+    if let Some(j) = &sol.jacobians {
+        let mut packed = Vec::with_capacity(n_edges * (24 + 2 * point_dim));
+        for i in 0..n_edges {
+            packed.extend_from_slice(&j.d_host[i]);
+            packed.extend_from_slice(&j.d_target[i]);
+            packed.extend_from_slice(&j.d_point[i * 2 * point_dim..(i + 1) * 2 * point_dim]);
+        }
+        let parts = split_rows(py, &packed, n_edges, true, &[&[2, 6], &[2, 6], &[2, point_dim]])?;
+        for (name, arr) in ["d_host", "d_target", "d_point"].iter().zip(parts) {
+            out.set_item(*name, arr)?;
+        }
+    }
+    Ok(out)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(bundle_adjust, m)?)
+}
