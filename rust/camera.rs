@@ -86,6 +86,22 @@ pub struct InverseDepthProjection {
     pub d_inverse_depth: Vector2<f64>,
 }
 
+/// `T_th = T_tw T_hw⁻¹` with its rotation matrix and adjoint, shared by every edge of a
+/// (host, target) pair.
+#[derive(Clone, Copy, Debug)]
+pub struct RelativePose {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+    pub adjoint: SMatrix<f64, 6, 6>,
+}
+
+impl RelativePose {
+    pub fn new(host_cw: &SE3, target_cw: &SE3) -> Self {
+        let t_th = target_cw.compose(&host_cw.inverse());
+        RelativePose { rotation: t_th.rot.matrix(), translation: t_th.t, adjoint: t_th.adjoint() }
+    }
+}
+
 pub fn project_inverse_depth(
     host_cw: &SE3,
     target_cw: &SE3,
@@ -94,19 +110,55 @@ pub fn project_inverse_depth(
     host_pixel: &Vector2<f64>,
     inverse_depth: f64,
 ) -> InverseDepthProjection {
-    let t_th = target_cw.compose(&host_cw.inverse());
-    let b = k_host.bearing(host_pixel.x, host_pixel.y);
-    let p = t_th.rot.act(&b) + inverse_depth * t_th.t;
-    let (pixel, dpi) = k_target.project(&p);
-    let dp_target = point_perturbation(&p, inverse_depth);
-    let d_target = dpi * dp_target;
-    let d_host = -(d_target * t_th.adjoint());
+    let rel = RelativePose::new(host_cw, target_cw);
+    project_inverse_depth_relative(&rel, k_host, k_target, host_pixel, inverse_depth)
+}
+
+/// `project_inverse_depth` with the relative pose precomputed.
+pub fn project_inverse_depth_relative(
+    rel: &RelativePose,
+    k_host: &Pinhole,
+    k_target: &Pinhole,
+    host_pixel: &Vector2<f64>,
+    inverse_depth: f64,
+) -> InverseDepthProjection {
+    let p = project_inverse_depth_target(rel, k_host, k_target, host_pixel, inverse_depth);
     InverseDepthProjection {
+        pixel: p.pixel,
+        depth: p.depth,
+        homogeneous_z: p.homogeneous_z,
+        d_host: -(p.d_target * rel.adjoint),
+        d_target: p.d_target,
+        d_inverse_depth: p.d_inverse_depth,
+    }
+}
+
+/// The target-side part of an inverse-depth projection: the solvers derive the host
+/// Jacobian as `d_host = −d_target Ad(T_th)` once per (host, target) pair.
+#[derive(Clone, Copy, Debug)]
+pub struct TargetProjection {
+    pub pixel: Vector2<f64>,
+    pub depth: f64,
+    pub homogeneous_z: f64,
+    pub d_target: Matrix2x6,
+    pub d_inverse_depth: Vector2<f64>,
+}
+
+pub fn project_inverse_depth_target(
+    rel: &RelativePose,
+    k_host: &Pinhole,
+    k_target: &Pinhole,
+    host_pixel: &Vector2<f64>,
+    inverse_depth: f64,
+) -> TargetProjection {
+    let b = k_host.bearing(host_pixel.x, host_pixel.y);
+    let p = rel.rotation * b + inverse_depth * rel.translation;
+    let (pixel, dpi) = k_target.project(&p);
+    TargetProjection {
         pixel,
         depth: p.z / inverse_depth,
         homogeneous_z: p.z,
-        d_host,
-        d_target,
-        d_inverse_depth: dpi * t_th.t,
+        d_target: dpi * point_perturbation(&p, inverse_depth),
+        d_inverse_depth: dpi * rel.translation,
     }
 }

@@ -1,98 +1,16 @@
 //! Bundle adjustment recovers known poses and points from noisy starts.
 
-use mambavo_core::ba::{self, Edge, LinearSolver, Options, Points, Problem, Status};
-use mambavo_core::camera::Pinhole;
+use mambavo_core::ba::{self, synthetic, LinearSolver, Options, Points, Problem, Status};
 use mambavo_core::lie::SE3;
-use nalgebra::{Vector2, Vector3, Vector6};
-
-struct Rng(u64);
-impl Rng {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545F4914F6CDD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (self.uniform().max(1e-300), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-    fn v6(&mut self, t: f64, r: f64) -> Vector6<f64> {
-        Vector6::new(
-            t * self.normal(),
-            t * self.normal(),
-            t * self.normal(),
-            r * self.normal(),
-            r * self.normal(),
-            r * self.normal(),
-        )
-    }
-}
-
-const K: Pinhole = Pinhole { fx: 320.0, fy: 320.0, cx: 320.0, cy: 240.0 };
-
-/// A forward-moving camera (T_cw) along a gently curving path.
-fn trajectory(n: usize, rng: &mut Rng) -> Vec<SE3> {
-    (0..n)
-        .map(|i| {
-            let t = i as f64;
-            let c2w = SE3::exp(&Vector6::new(0.15 * t, 0.02 * t, 0.25 * t, 0.01 * t, 0.02 * t, 0.005 * t));
-            let jitter = SE3::exp(&rng.v6(0.01, 0.005));
-            jitter.compose(&c2w).inverse()
-        })
-        .collect()
-}
+use nalgebra::Vector3;
 
 struct Scene {
     gt: Problem,
     start: Problem,
 }
 
-/// An inverse-depth window: `per_frame` points hosted in each frame, observed by all frames.
 fn window(n: usize, per_frame: usize, n_fixed: usize, noise_px: f64, outliers: f64, seed: u64) -> Scene {
-    let mut rng = Rng(seed);
-    let poses = trajectory(n, &mut rng);
-    let (mut host, mut pixel, mut inv) = (vec![], vec![], vec![]);
-    let mut edges = vec![];
-    for h in 0..n {
-        for _ in 0..per_frame {
-            let uv = Vector2::new(40.0 + 560.0 * rng.uniform(), 40.0 + 400.0 * rng.uniform());
-            let depth = 3.0 + 5.0 * rng.uniform();
-            let pt = inv.len();
-            host.push(h);
-            pixel.push(uv);
-            inv.push(1.0 / depth);
-            let xw = poses[h].inverse().act(&(K.bearing(uv.x, uv.y) * depth));
-            for (f, pose) in poses.iter().enumerate() {
-                if f == h {
-                    continue;
-                }
-                let pc = pose.act(&xw);
-                let mut target = Vector2::new(K.fx * pc.x / pc.z + K.cx, K.fy * pc.y / pc.z + K.cy);
-                target += Vector2::new(noise_px * rng.normal(), noise_px * rng.normal());
-                if rng.uniform() < outliers {
-                    target += Vector2::new(30.0 * rng.normal(), 30.0 * rng.normal());
-                }
-                edges.push(Edge { point: pt, frame: f, target, weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
-            }
-        }
-    }
-    let gt = Problem {
-        poses: poses.clone(),
-        n_fixed,
-        intrinsics: vec![K; n],
-        points: Points::InverseDepth { host: host.clone(), pixel: pixel.clone(), inverse_depth: inv.clone() },
-        edges,
-    };
-    let mut start = gt.clone();
-    for p in start.poses.iter_mut().skip(n_fixed) {
-        *p = SE3::exp(&rng.v6(0.07, 0.025)).compose(p);
-    }
-    if let Points::InverseDepth { inverse_depth, .. } = &mut start.points {
-        for z in inverse_depth.iter_mut() {
-            *z *= 1.0 + 0.1 * rng.normal();
-        }
-    }
+    let (gt, start) = synthetic::window(n, per_frame, n_fixed, noise_px, outliers, seed);
     Scene { gt, start }
 }
 
@@ -162,37 +80,8 @@ fn huber_rejects_gross_outliers() {
     assert!(trans_plain > 2.0 * trans, "{trans_plain} vs {trans}");
 }
 
-/// A global problem with 3-D points, solved by the sparse solver.
 fn global(n: usize, m: usize, seed: u64) -> (Problem, Problem) {
-    let mut rng = Rng(seed);
-    let poses = trajectory(n, &mut rng);
-    let mut points = vec![];
-    let mut edges = vec![];
-    for j in 0..m {
-        let anchor = (j * n) / m;
-        let uv = Vector2::new(40.0 + 560.0 * rng.uniform(), 40.0 + 400.0 * rng.uniform());
-        let xw = poses[anchor].inverse().act(&(K.bearing(uv.x, uv.y) * (3.0 + 5.0 * rng.uniform())));
-        points.push(xw);
-        for (f, pose) in poses.iter().enumerate().skip(anchor.saturating_sub(3)).take(7) {
-            let pc = pose.act(&xw);
-            if pc.z < 0.5 {
-                continue;
-            }
-            let target = Vector2::new(K.fx * pc.x / pc.z + K.cx, K.fy * pc.y / pc.z + K.cy);
-            edges.push(Edge { point: j, frame: f, target, weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
-        }
-    }
-    let gt = Problem { poses, n_fixed: 2, intrinsics: vec![K; n], points: Points::World(points), edges };
-    let mut start = gt.clone();
-    for p in start.poses.iter_mut().skip(2) {
-        *p = SE3::exp(&rng.v6(0.02, 0.005)).compose(p);
-    }
-    if let Points::World(x) = &mut start.points {
-        for p in x.iter_mut() {
-            *p += Vector3::new(0.05 * rng.normal(), 0.05 * rng.normal(), 0.05 * rng.normal());
-        }
-    }
-    (gt, start)
+    synthetic::global(n, m, 0.0, seed)
 }
 
 #[test]
@@ -210,18 +99,22 @@ fn sparse_and_dense_solvers_agree_on_world_points() {
 #[test]
 fn results_do_not_depend_on_the_thread_count() {
     let scene = window(10, 40, 2, 1.0, 0.1, 5);
-    let run = |threads| {
-        rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap()
-            .install(|| ba::solve(&scene.start, &Options::default()).unwrap())
-    };
-    let (a, b) = (run(1), run(2));
-    assert_eq!(a.iterations, b.iterations);
-    let (rot, trans) = pose_errors(&a.poses, &b.poses);
-    assert!(rot <= 1e-12 && trans <= 1e-12);
-    assert!((a.final_cost - b.final_cost).abs() <= 1e-12 * a.final_cost);
+    let (_, global_start) = global(80, 2000, 8);
+    for (problem, solver) in [(&scene.start, LinearSolver::Dense), (&global_start, LinearSolver::Sparse)] {
+        let opts = Options { linear_solver: solver, ..Default::default() };
+        let run = |threads| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| ba::solve(problem, &opts).unwrap())
+        };
+        let (a, b) = (run(1), run(3));
+        assert_eq!(a.iterations, b.iterations);
+        let (rot, trans) = pose_errors(&a.poses, &b.poses);
+        assert!(rot <= 1e-12 && trans <= 1e-12);
+        assert!((a.final_cost - b.final_cost).abs() <= 1e-12 * a.final_cost);
+    }
 }
 
 #[test]

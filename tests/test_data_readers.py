@@ -425,3 +425,12 @@ def test_detection_errors(tmp_path):
         load_sequence(tmp_path, format="colmap")
     with pytest.raises(ValueError, match="color"):
         ImageFolderSequence(tmp_path, color="hsv")
+
+
+def test_euroc_intrinsics_override_without_sensor_yaml(tmp_path):
+    make_euroc(tmp_path)
+    (tmp_path / "mav0" / "cam0" / "sensor.yaml").unlink()
+    with pytest.raises(ValueError, match="no calibration found"):
+        load_sequence(tmp_path)
+    seq = load_sequence(tmp_path, intrinsics=[40, 40, 32, 24])
+    assert seq.camera == Camera((40, 40, 32, 24), W, H) and np.allclose(seq.T_BS, np.eye(4))

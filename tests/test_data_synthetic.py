@@ -290,3 +290,18 @@ def test_window_culling_is_exact():
         full, _ = scene.raycast(p, (T[:3, :3].astype(np.float32) @ rays))
         assert np.array_equal(depth.reshape(-1), full)
         checked += 1
+
+
+def test_photo_textures_from_matplotlib_samples():
+    pytest.importorskip("matplotlib")
+    from mambavo.data.synthetic import make_textures
+
+    plain = make_textures(0, count=2, size=64)
+    with_photos = make_textures(0, count=2, size=64, photo_textures=True)
+    assert len(with_photos) > len(plain)
+    for tex in with_photos:
+        assert tex.shape == (64, 64, 3) and 0 <= tex.min() and tex.max() <= 1
+        # Seamless: the wrap-around edge is no stronger than the interior.
+        assert np.abs(tex[0] - tex[-1]).mean() <= np.abs(np.diff(tex, axis=0)).mean() * 3 + 1e-9
+    seq = make_sequence(1, 2, width=80, height=60, photo_textures=True, texture_size=64)
+    assert len(seq.scene._atlas.x0) > 8 and seq[1].image.std() > 5

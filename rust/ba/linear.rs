@@ -2,7 +2,7 @@
 //! (faer, AMD ordering, symbolic factorisation computed once per problem) for large ones.
 
 use super::problem::LinearSolver;
-use super::schur::{Reduced, Structure};
+use super::schur::{blocks_to_dense, Reduced, Structure};
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
 use faer::sparse::linalg::cholesky::{factorize_symbolic_cholesky, SymbolicCholesky, SymmetricOrdering};
@@ -77,31 +77,28 @@ impl ReducedSolver {
         })))
     }
 
-    /// Returns δ with `S δ = −v`, or `None` when S is not positive definite.
-    pub fn solve(&mut self, st: &Structure, red: &Reduced) -> Option<Vec<f64>> {
+    /// Returns δ with `S δ = −v` for a dense S, or `None` when S is not positive definite.
+    pub fn solve_dense(s: Mat<f64>, rhs: &[f64]) -> Option<Vec<f64>> {
+        let n = rhs.len();
+        let mut x: Vec<f64> = rhs.iter().map(|v| -v).collect();
+        if n == 0 {
+            return Some(x);
+        }
+        let llt = s.llt(Side::Lower).ok()?;
+        llt.solve_in_place_with_conj(Conj::No, MatMut::from_column_major_slice_mut(&mut x, n, 1));
+        x.iter().all(|v| v.is_finite()).then_some(x)
+    }
+
+    /// Returns δ with `S δ = −v` from the block form (sparse solver), or `None` when S is
+    /// not positive definite.
+    pub fn solve_blocks(&mut self, st: &Structure, red: &Reduced) -> Option<Vec<f64>> {
         let n = 6 * st.n_free;
         let mut x: Vec<f64> = red.rhs.iter().map(|v| -v).collect();
         if n == 0 {
             return Some(x);
         }
         match self {
-            ReducedSolver::Dense => {
-                let mut s = Mat::<f64>::zeros(n, n);
-                for b in 0..st.n_free {
-                    for (bi, &a) in st.column_rows.row(b).iter().enumerate() {
-                        let blk = &red.columns[b][bi];
-                        for c in 0..6 {
-                            for r in 0..6 {
-                                s[(6 * a + r, 6 * b + c)] = blk[(r, c)];
-                                s[(6 * b + c, 6 * a + r)] = blk[(r, c)];
-                            }
-                        }
-                    }
-                }
-                let llt = s.llt(Side::Lower).ok()?;
-                let rhs = MatMut::from_column_major_slice_mut(&mut x, n, 1);
-                llt.solve_in_place_with_conj(Conj::No, rhs);
-            }
+            ReducedSolver::Dense => return Self::solve_dense(blocks_to_dense(st, &red.columns), &red.rhs),
             ReducedSolver::Sparse(sys) => {
                 for (v, &(b, bi, r, c)) in sys.values.iter_mut().zip(&sys.source) {
                     *v = red.columns[b as usize][bi as usize][(r as usize, c as usize)];

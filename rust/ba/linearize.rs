@@ -1,7 +1,8 @@
 //! Residuals, masks, robust weights and analytic Jacobians of every edge (rayon, per edge).
 
 use super::problem::{Edge, Options, Points, Problem};
-use crate::camera::{project_inverse_depth, project_point};
+use super::schur::Structure;
+use crate::camera::{project_inverse_depth_target, project_point, RelativePose};
 use crate::lie::SE3;
 use nalgebra::{SMatrix, Vector2};
 use rayon::prelude::*;
@@ -9,7 +10,8 @@ use rayon::prelude::*;
 pub type Mat2x6 = SMatrix<f64, 2, 6>;
 
 /// The linearisation of one edge. `d_point` holds 2×D values (D = 1 or 3), row-major.
-#[derive(Clone, Copy, Debug)]
+/// The host Jacobian of an inverse-depth edge is `−d_target Ad(T_th)` of its pair.
+#[derive(Clone, Copy, Debug, Default)]
 pub struct EdgeLin {
     pub active: bool,
     pub residual: Vector2<f64>,
@@ -18,22 +20,11 @@ pub struct EdgeLin {
     pub robust: f64,
     /// Robustified cost of this edge, ½ρ(s) with s = Σ w r².
     pub cost: f64,
-    pub d_host: Mat2x6,
     pub d_target: Mat2x6,
     pub d_point: [f64; 6],
     /// Pose indices (host, target); host == target for world points.
     pub host: usize,
     pub target: usize,
-}
-
-impl EdgeLin {
-    /// The poses this edge depends on with their Jacobians: (target) for world points,
-    /// (target, host) for inverse depth.
-    pub fn pose_jacobians(&self) -> impl Iterator<Item = (usize, &Mat2x6)> {
-        let both = self.host != self.target;
-        std::iter::once((self.target, &self.d_target))
-            .chain(both.then_some((self.host, &self.d_host)))
-    }
 }
 
 /// Huber on the whitened squared norm s: returns (ρ(s), ρ'(s)).
@@ -52,7 +43,14 @@ fn huber(s: f64, delta: f64) -> (f64, f64) {
 ///    pixel;
 /// 2. an inverse-depth edge observed in its own host frame (it carries no information);
 /// 3. the residual norm exceeds `max_residual`.
-pub fn linearize_edge(problem_poses: &[SE3], problem: &Problem, points: &Points, e: &Edge, opts: &Options) -> EdgeLin {
+pub fn linearize_edge(
+    problem_poses: &[SE3],
+    problem: &Problem,
+    points: &Points,
+    e: &Edge,
+    rel: Option<&RelativePose>,
+    opts: &Options,
+) -> EdgeLin {
     let k = &problem.intrinsics[e.frame];
     let mut lin = EdgeLin {
         active: false,
@@ -60,7 +58,6 @@ pub fn linearize_edge(problem_poses: &[SE3], problem: &Problem, points: &Points,
         w: Vector2::zeros(),
         robust: 0.0,
         cost: 0.0,
-        d_host: Mat2x6::zeros(),
         d_target: Mat2x6::zeros(),
         d_point: [0.0; 6],
         host: e.frame,
@@ -72,16 +69,16 @@ pub fn linearize_edge(problem_poses: &[SE3], problem: &Problem, points: &Points,
             let h = host[e.point];
             let rho = inverse_depth[e.point];
             lin.host = h;
-            let p = project_inverse_depth(
-                &problem_poses[h],
-                &problem_poses[e.frame],
-                &problem.intrinsics[h],
-                k,
-                &pixel[e.point],
-                rho,
-            );
+            let computed;
+            let rel = match rel {
+                Some(r) => r,
+                None => {
+                    computed = RelativePose::new(&problem_poses[h], &problem_poses[e.frame]);
+                    &computed
+                }
+            };
+            let p = project_inverse_depth_target(rel, &problem.intrinsics[h], k, &pixel[e.point], rho);
             lin.residual = p.pixel - e.target;
-            lin.d_host = p.d_host;
             lin.d_target = p.d_target;
             lin.d_point[0] = p.d_inverse_depth.x;
             lin.d_point[1] = p.d_inverse_depth.y;
@@ -113,8 +110,41 @@ pub fn linearize_edge(problem_poses: &[SE3], problem: &Problem, points: &Points,
     lin
 }
 
-pub fn linearize_all(poses: &[SE3], problem: &Problem, points: &Points, opts: &Options) -> Vec<EdgeLin> {
-    problem.edges.par_iter().map(|e| linearize_edge(poses, problem, points, e, opts)).collect()
+/// Adjoints `Ad(T_th)` of each (host, target) pair of an inverse-depth problem (empty for
+/// world points), at the poses the edges were linearised at.
+pub fn pair_adjoints(poses: &[SE3], points: &Points, st: &Structure) -> Vec<RelativePose> {
+    match points {
+        Points::InverseDepth { .. } => {
+            st.pairs.par_iter().map(|&(h, t)| RelativePose::new(&poses[h], &poses[t])).collect()
+        }
+        Points::World(_) => Vec::new(),
+    }
+}
+
+/// Linearises every edge into `out` (reused between iterations to avoid reallocation) and
+/// returns the pairs' relative poses.
+pub fn linearize_into(
+    out: &mut Vec<EdgeLin>,
+    poses: &[SE3],
+    problem: &Problem,
+    points: &Points,
+    st: &Structure,
+    opts: &Options,
+) -> Vec<RelativePose> {
+    let rel = pair_adjoints(poses, points, st);
+    // Written in place: an EdgeLin is a few hundred bytes, and moving each into a fresh
+    // vector showed up as memmove and page faults in profiles.
+    out.resize(problem.edges.len(), EdgeLin::default());
+    out.par_iter_mut().zip(problem.edges.par_iter()).enumerate().for_each(|(i, (o, e))| {
+        *o = linearize_edge(poses, problem, points, e, rel.get(st.edge_pair[i]), opts);
+    });
+    rel
+}
+
+pub fn linearize_all(poses: &[SE3], problem: &Problem, points: &Points, st: &Structure, opts: &Options) -> Vec<EdgeLin> {
+    let mut out = Vec::with_capacity(problem.edges.len());
+    linearize_into(&mut out, poses, problem, points, st, opts);
+    out
 }
 
 /// Total robust cost, summed in edge order (deterministic for any thread count).

@@ -5,15 +5,17 @@ pub mod linear;
 pub mod linearize;
 pub mod problem;
 pub mod schur;
+pub mod synthetic;
 
 pub use problem::{Edge, EdgeJacobians, LinearSolver, Options, Points, Problem, Solution, Status};
 
 use crate::error::{Error, Result};
 use crate::lie::SE3;
 use linear::ReducedSolver;
-use linearize::{linearize_all, total_cost, EdgeLin};
+use crate::camera::RelativePose;
+use linearize::{linearize_into, total_cost, EdgeLin};
 use nalgebra::{Vector3, Vector6};
-use schur::{back_substitute, point_systems, reduce, Structure};
+use schur::{assemble_poses, back_substitute, point_systems, reduce_blocks, reduce_dense, Structure};
 
 /// Absolute damping added to every diagonal entry: keeps S positive definite for poses and
 /// points without active edges (their update is then exactly zero).
@@ -27,10 +29,11 @@ pub fn solve(problem: &Problem, opts: &Options) -> Result<Solution> {
     if opts.max_iterations > 10_000 {
         return Err(Error::invalid("max_iterations", "at most 10000"));
     }
-    match problem.points {
+    // One hop into the rayon pool for the whole solve, instead of one per parallel step.
+    rayon::scope(|_| match problem.points {
         Points::InverseDepth { .. } => run::<1>(problem, opts),
         Points::World(_) => run::<3>(problem, opts),
-    }
+    })
 }
 
 fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
@@ -76,7 +79,9 @@ fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
     let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem));
     let mut poses = problem.poses.clone();
     let mut points = problem.points.clone();
-    let mut lins = linearize_all(&poses, problem, &points, opts);
+    let mut lins = Vec::with_capacity(problem.edges.len());
+    let mut rel = linearize_into(&mut lins, &poses, problem, &points, &st, opts);
+    let mut cand_lins = Vec::with_capacity(lins.len());
     let initial_cost = total_cost(&lins);
     let mut cost = initial_cost;
     let mut lambda = opts.initial_lambda.max(0.0);
@@ -100,9 +105,19 @@ fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
             break;
         }
         iterations += 1;
-        let pts = point_systems::<D>(&st, &lins, lambda, ABSOLUTE_DAMPING);
-        let red = reduce::<D>(&st, &lins, &pts, lambda, ABSOLUTE_DAMPING);
-        let Some(dpose) = solver.solve(&st, &red) else {
+        let pts = point_systems::<D>(&st, &lins, &rel, lambda, ABSOLUTE_DAMPING);
+        let pose_system = assemble_poses(&st, &lins, &rel);
+        let solved = match solver {
+            ReducedSolver::Dense => {
+                let (s, v) = reduce_dense::<D>(&st, pose_system, &pts, lambda, ABSOLUTE_DAMPING);
+                ReducedSolver::solve_dense(s, &v)
+            }
+            ReducedSolver::Sparse(_) => {
+                let red = reduce_blocks::<D>(&st, pose_system, &pts, lambda, ABSOLUTE_DAMPING);
+                solver.solve_blocks(&st, &red)
+            }
+        };
+        let Some(dpose) = solved else {
             lambda = (lambda * 10.0).max(1e-6);
             if lambda > MAX_LAMBDA {
                 status = Status::NoProgress;
@@ -114,13 +129,14 @@ fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
         let step2: f64 = dpose.iter().map(|v| v * v).sum::<f64>()
             + dpoint.iter().map(|d| d.norm_squared()).sum::<f64>();
         let (cand_poses, cand_points) = apply_update::<D>(&poses, &points, problem.n_fixed, &dpose, &dpoint);
-        let cand_lins = linearize_all(&cand_poses, problem, &cand_points, opts);
+        let cand_rel = linearize_into(&mut cand_lins, &cand_poses, problem, &cand_points, &st, opts);
         let new_cost = total_cost(&cand_lins);
         if new_cost.is_finite() && new_cost <= cost {
             let decrease = cost - new_cost;
             poses = cand_poses;
             points = cand_points;
-            lins = cand_lins;
+            std::mem::swap(&mut lins, &mut cand_lins);
+            rel = cand_rel;
             lambda = (lambda / 3.0).max(MIN_LAMBDA);
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
             cost = new_cost;
@@ -137,7 +153,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
         }
     }
 
-    let jacobians = opts.return_jacobians.then(|| export_jacobians::<D>(&lins));
+    let jacobians = opts.return_jacobians.then(|| export_jacobians::<D>(&st, &lins, &rel));
     Ok(Solution {
         poses,
         points,
@@ -152,7 +168,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
     })
 }
 
-fn export_jacobians<const D: usize>(lins: &[EdgeLin]) -> EdgeJacobians {
+fn export_jacobians<const D: usize>(st: &Structure, lins: &[EdgeLin], rel: &[RelativePose]) -> EdgeJacobians {
     let row_major = |m: &linearize::Mat2x6| {
         let mut out = [0.0; 12];
         for r in 0..2 {
@@ -162,8 +178,16 @@ fn export_jacobians<const D: usize>(lins: &[EdgeLin]) -> EdgeJacobians {
         }
         out
     };
+    let d_host = lins
+        .iter()
+        .enumerate()
+        .map(|(i, l)| match rel.get(st.edge_pair[i]) {
+            Some(r) if l.host != l.target => row_major(&-(l.d_target * r.adjoint)),
+            _ => [0.0; 12],
+        })
+        .collect();
     EdgeJacobians {
-        d_host: lins.iter().map(|l| if l.host == l.target { [0.0; 12] } else { row_major(&l.d_host) }).collect(),
+        d_host,
         d_target: lins.iter().map(|l| row_major(&l.d_target)).collect(),
         d_point: lins.iter().flat_map(|l| l.d_point[..2 * D].to_vec()).collect(),
     }

@@ -9,6 +9,9 @@
 //! bitwise independent of the thread count.
 
 use super::linearize::EdgeLin;
+use crate::camera::RelativePose;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
 use nalgebra::{SMatrix, SVector};
 use rayon::prelude::*;
 
@@ -57,6 +60,10 @@ pub struct Structure {
     pub slot_edges: Csr,
     /// Row slots (≥ the column) of each column's blocks, sorted.
     pub column_rows: Csr,
+    /// Distinct (host, target) pose pairs of the edges, and each edge's pair.
+    pub pairs: Vec<(usize, usize)>,
+    pub edge_pair: Vec<usize>,
+    pub pair_edges: Csr,
 }
 
 impl Structure {
@@ -88,19 +95,47 @@ impl Structure {
             }
         }
         let mut slot_points = vec![Vec::new(); n_free];
-        let mut column_rows: Vec<Vec<usize>> = (0..n_free).map(|b| vec![b]).collect();
         for (pt, slots) in point_slots.iter_mut().enumerate() {
             slots.sort_unstable();
             slots.dedup();
-            for (i, &b) in slots.iter().enumerate() {
+            for &b in slots.iter() {
                 slot_points[b].push(pt);
-                column_rows[b].extend_from_slice(&slots[i..]);
             }
         }
-        for rows in column_rows.iter_mut() {
-            rows.sort_unstable();
-            rows.dedup();
-        }
+        // Block rows of each column: the diagonal, plus every slot seen with it by a point.
+        let mut mark = vec![usize::MAX; n_free];
+        let column_rows: Vec<Vec<usize>> = (0..n_free)
+            .map(|b| {
+                let mut rows = vec![b];
+                mark[b] = b;
+                for &pt in &slot_points[b] {
+                    for &a in point_slots[pt].iter().filter(|&&a| a > b) {
+                        if mark[a] != b {
+                            mark[a] = b;
+                            rows.push(a);
+                        }
+                    }
+                }
+                rows.sort_unstable();
+                rows
+            })
+            .collect();
+        let mut pair_index = std::collections::HashMap::new();
+        let mut pairs = Vec::new();
+        let mut pair_edges: Vec<Vec<usize>> = Vec::new();
+        let edge_pair = edges
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, h, t))| {
+                let idx = *pair_index.entry((h, t)).or_insert_with(|| {
+                    pairs.push((h, t));
+                    pair_edges.push(Vec::new());
+                    pairs.len() - 1
+                });
+                pair_edges[idx].push(i);
+                idx
+            })
+            .collect();
         Structure {
             n_free,
             n_fixed,
@@ -109,6 +144,9 @@ impl Structure {
             slot_points: Csr::from_lists(slot_points),
             slot_edges: Csr::from_lists(slot_edges),
             column_rows: Csr::from_lists(column_rows),
+            pairs,
+            edge_pair,
+            pair_edges: Csr::from_lists(pair_edges),
         }
     }
 
@@ -125,10 +163,20 @@ pub struct PointSystem<const D: usize> {
     /// (C + damping)⁻¹, zero for a point with no active edge.
     pub c_inv: SMatrix<f64, D, D>,
     pub g: SVector<f64, D>,
-    /// E_ak for each slot of `point_slots`, in the same order.
+}
+
+/// The points' blocks: per point C⁻¹ and g, and the E blocks laid out like
+/// `Structure::point_slots.items` (E_ak for each slot a of point k).
+#[derive(Clone, Debug)]
+pub struct PointBlocks<const D: usize> {
+    pub points: Vec<PointSystem<D>>,
     pub e: Vec<SMatrix<f64, 6, D>>,
-    /// Undamped diagonal of C (for the damping of the next try).
-    pub c_diag: SVector<f64, D>,
+}
+
+impl<const D: usize> PointBlocks<D> {
+    pub fn e_of(&self, st: &Structure, k: usize) -> &[SMatrix<f64, 6, D>] {
+        &self.e[st.point_slots.offsets[k]..st.point_slots.offsets[k + 1]]
+    }
 }
 
 fn point_jacobian<const D: usize>(lin: &EdgeLin) -> SMatrix<f64, 2, D> {
@@ -136,29 +184,30 @@ fn point_jacobian<const D: usize>(lin: &EdgeLin) -> SMatrix<f64, 2, D> {
     SMatrix::<f64, 2, D>::from_fn(|r, c| lin.d_point[r * D + c])
 }
 
-fn weighted(m: &SMatrix<f64, 2, 6>, w: &nalgebra::Vector2<f64>) -> SMatrix<f64, 2, 6> {
-    let mut out = *m;
-    for c in 0..6 {
-        out[(0, c)] *= w.x;
-        out[(1, c)] *= w.y;
-    }
-    out
-}
-
-/// Per-point blocks (parallel over points).
+/// Per-point blocks (parallel over points). The host block of an inverse-depth edge uses
+/// `J_h = −J_t Ad`, so `E_hk −= Adᵀ (J_tᵀ W J_p)`.
 pub fn point_systems<const D: usize>(
     st: &Structure,
     lins: &[EdgeLin],
+    rel: &[RelativePose],
     lambda: f64,
     abs_damping: f64,
-) -> Vec<PointSystem<D>> {
-    (0..st.point_edges.rows())
+) -> PointBlocks<D> {
+    let mut e = vec![SMatrix::<f64, 6, D>::zeros(); st.point_slots.items.len()];
+    let mut chunks: Vec<&mut [SMatrix<f64, 6, D>]> = Vec::with_capacity(st.point_slots.rows());
+    let mut rest = e.as_mut_slice();
+    for k in 0..st.point_slots.rows() {
+        let (head, tail) = rest.split_at_mut(st.point_slots.row(k).len());
+        chunks.push(head);
+        rest = tail;
+    }
+    let points = chunks
         .into_par_iter()
-        .map(|k| {
+        .enumerate()
+        .map(|(k, e)| {
             let slots = st.point_slots.row(k);
             let mut c = SMatrix::<f64, D, D>::zeros();
             let mut g = SVector::<f64, D>::zeros();
-            let mut e = vec![SMatrix::<f64, 6, D>::zeros(); slots.len()];
             for &ei in st.point_edges.row(k) {
                 let l = &lins[ei];
                 if !l.active {
@@ -168,107 +217,249 @@ pub fn point_systems<const D: usize>(
                 let wjp = SMatrix::<f64, 2, D>::from_fn(|r, cc| jp[(r, cc)] * l.w[r]);
                 c += jp.transpose() * wjp;
                 g += wjp.transpose() * l.residual;
-                for (pose, jpose) in l.pose_jacobians() {
-                    if let Some(s) = st.slot(pose) {
-                        let idx = slots.binary_search(&s).expect("slot of point");
-                        e[idx] += jpose.transpose() * wjp;
+                let u = l.d_target.transpose() * wjp; // J_tᵀ W J_p, 6×D
+                if let Some(s) = st.slot(l.target) {
+                    e[slots.binary_search(&s).expect("slot of point")] += u;
+                }
+                if l.host != l.target {
+                    if let Some(s) = st.slot(l.host) {
+                        let ad = &rel[st.edge_pair[ei]].adjoint;
+                        e[slots.binary_search(&s).expect("slot of point")] -= ad.transpose() * u;
                     }
                 }
             }
-            let c_diag = c.diagonal();
             let mut damped = c;
             let mut any = false;
             for i in 0..D {
-                any |= c_diag[i] > 0.0;
-                damped[(i, i)] += lambda * c_diag[i] + abs_damping;
+                any |= c[(i, i)] > 0.0;
+                damped[(i, i)] += lambda * c[(i, i)] + abs_damping;
             }
             let c_inv = if any {
                 damped.cholesky().map(|ch| ch.inverse()).unwrap_or_else(SMatrix::zeros)
             } else {
                 SMatrix::zeros()
             };
-            PointSystem { c_inv, g, e, c_diag }
+            PointSystem { c_inv, g }
         })
-        .collect()
+        .collect();
+    PointBlocks { points, e }
 }
 
-/// The reduced camera system: blocks of S per column (lower triangle) and the rhs v.
+/// Pose blocks `B` (lower triangle, per column of the pattern) and the pose gradient.
+#[derive(Clone, Debug)]
+pub struct PoseSystem {
+    pub columns: Vec<Vec<Block>>,
+    pub g: Vec<f64>,
+}
+
+/// Assembles B and g_p per (host, target) pair: with `J_h = −J_t Ad(T_th)` every edge of a
+/// pair adds only `A = J_tᵀ W J_t` and `J_tᵀ W r`; the pair then contributes
+/// `B_tt += A`, `B_hh += Adᵀ A Ad`, `B_th −= A Ad`, `g_h −= Adᵀ (J_tᵀ W r)`.
+pub fn assemble_poses(st: &Structure, lins: &[EdgeLin], rel: &[RelativePose]) -> PoseSystem {
+    // Edges are streamed in storage order (pairs interleave there, so walking a pair's
+    // edges would miss the cache) in fixed-size chunks, each with its own per-pair sums,
+    // reduced in chunk order: deterministic for any thread count.
+    const CHUNK: usize = 2048;
+    let n_pairs = st.pairs.len();
+    let partial: Vec<Vec<(Block, SVector<f64, 6>)>> = lins
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
+            let mut sums = vec![(Block::zeros(), SVector::<f64, 6>::zeros()); n_pairs];
+            for (i, l) in chunk.iter().enumerate() {
+                if !l.active {
+                    continue;
+                }
+                let (a, g) = &mut sums[st.edge_pair[c * CHUNK + i]];
+                // Two rank-1 updates on full 6×6 columns vectorise better than a triangle.
+                let j0 = l.d_target.row(0).transpose();
+                let j1 = l.d_target.row(1).transpose();
+                let (w0, w1) = (l.w.x, l.w.y);
+                *a += (w0 * j0) * j0.transpose() + (w1 * j1) * j1.transpose();
+                *g += j0 * (w0 * l.residual.x) + j1 * (w1 * l.residual.y);
+            }
+            sums
+        })
+        .collect();
+    let sums: Vec<(Block, SVector<f64, 6>)> = (0..n_pairs)
+        .map(|p| {
+            let mut a = Block::zeros();
+            let mut g = SVector::<f64, 6>::zeros();
+            for part in &partial {
+                a += part[p].0;
+                g += part[p].1;
+            }
+            (a, g)
+        })
+        .collect();
+    let mut columns: Vec<Vec<Block>> =
+        (0..st.n_free).map(|b| vec![Block::zeros(); st.column_rows.row(b).len()]).collect();
+    let mut gp = vec![0.0; 6 * st.n_free];
+    let mut add_g = |slot: usize, v: &SVector<f64, 6>| {
+        for i in 0..6 {
+            gp[6 * slot + i] += v[i];
+        }
+    };
+    for (p, &(h, t)) in st.pairs.iter().enumerate() {
+        let (a, g) = &sums[p];
+        if h == t {
+            // World points (one pose per edge); inverse-depth self edges are never active.
+            if let Some(s) = st.slot(t) {
+                columns[s][0] += a;
+                add_g(s, g);
+            }
+            continue;
+        }
+        let ad = &rel[p].adjoint;
+        let (sh, stt) = (st.slot(h), st.slot(t));
+        if let Some(s) = stt {
+            columns[s][0] += a;
+            add_g(s, g);
+        }
+        if let Some(s) = sh {
+            columns[s][0] += ad.transpose() * a * ad;
+            add_g(s, &-(ad.transpose() * g));
+        }
+        if let (Some(sh), Some(stt)) = (sh, stt) {
+            let cross = -(a * ad); // rows of t, columns of h
+            if stt > sh {
+                let i = st.block_index(stt, sh);
+                columns[sh][i] += cross;
+            } else {
+                let i = st.block_index(sh, stt);
+                columns[stt][i] += cross.transpose();
+            }
+        }
+    }
+    PoseSystem { columns, g: gp }
+}
+
+/// The reduced camera system as blocks of S per column (lower triangle) and the rhs v.
 #[derive(Clone, Debug)]
 pub struct Reduced {
     pub columns: Vec<Vec<Block>>,
     pub rhs: Vec<f64>,
 }
 
-/// Assembles S and v (parallel over columns, deterministic).
-pub fn reduce<const D: usize>(
+fn damp(block: &mut Block, lambda: f64, abs_damping: f64) {
+    for i in 0..6 {
+        block[(i, i)] += lambda * block[(i, i)] + abs_damping;
+    }
+}
+
+/// `v = g_p − Σ_k E_k C_k⁻¹ g_k`.
+fn reduced_rhs<const D: usize>(st: &Structure, g: &[f64], blocks: &PointBlocks<D>) -> Vec<f64> {
+    let mut v = g.to_vec();
+    for (k, p) in blocks.points.iter().enumerate() {
+        let cg = p.c_inv * p.g;
+        let e = blocks.e_of(st, k);
+        for (i, &s) in st.point_slots.row(k).iter().enumerate() {
+            let d = e[i] * cg;
+            for r in 0..6 {
+                v[6 * s + r] -= d[r];
+            }
+        }
+    }
+    v
+}
+
+/// Sparse path: S block by block (parallel over columns, deterministic).
+pub fn reduce_blocks<const D: usize>(
     st: &Structure,
-    lins: &[EdgeLin],
-    points: &[PointSystem<D>],
+    poses: PoseSystem,
+    blocks: &PointBlocks<D>,
     lambda: f64,
     abs_damping: f64,
 ) -> Reduced {
-    let cols: Vec<(Vec<Block>, SVector<f64, 6>)> = (0..st.n_free)
+    let rhs = reduced_rhs(st, &poses.g, blocks);
+    let columns: Vec<Vec<Block>> = poses
+        .columns
         .into_par_iter()
-        .map(|b| {
+        .enumerate()
+        .map(|(b, mut out)| {
+            damp(&mut out[0], lambda, abs_damping);
             let rows = st.column_rows.row(b);
-            let mut blocks = vec![Block::zeros(); rows.len()];
-            let mut v = SVector::<f64, 6>::zeros();
-            let find = |a: usize| rows.binary_search(&a).expect("block in pattern");
-            for &ei in st.slot_edges.row(b) {
-                let l = &lins[ei];
-                if !l.active {
-                    continue;
-                }
-                let jb = if st.slot(l.target) == Some(b) { &l.d_target } else { &l.d_host };
-                let wjb = weighted(jb, &l.w);
-                v += wjb.transpose() * l.residual;
-                // Row poses a ≥ b among the edge's own poses.
-                for (pose, ja) in l.pose_jacobians() {
-                    if let Some(a) = st.slot(pose) {
-                        if a >= b {
-                            blocks[find(a)] += ja.transpose() * wjb;
-                        }
-                    }
-                }
-            }
-            // Damping on the undamped B diagonal.
-            let diag = blocks[0].diagonal();
-            for i in 0..6 {
-                blocks[0][(i, i)] += lambda * diag[i] + abs_damping;
-            }
-            // Schur complement: S_ab −= E_ak C_k⁻¹ E_bkᵀ, and v_b −= E_bk C_k⁻¹ g_k.
             for &k in st.slot_points.row(b) {
-                let p = &points[k];
+                let p = &blocks.points[k];
+                let e = blocks.e_of(st, k);
                 let slots = st.point_slots.row(k);
                 let ib = slots.binary_search(&b).expect("slot of point");
-                let f_b = p.e[ib] * p.c_inv; // 6×D
-                v -= f_b * p.g;
+                let f_b = e[ib] * p.c_inv;
+                let mut cursor = 0;
                 for (ia, &a) in slots.iter().enumerate().skip(ib) {
-                    blocks[find(a)] -= p.e[ia] * f_b.transpose();
+                    // Both lists are sorted: advance instead of searching.
+                    while rows[cursor] != a {
+                        cursor += 1;
+                    }
+                    out[cursor] -= e[ia] * f_b.transpose();
                 }
             }
-            (blocks, v)
+            out
         })
         .collect();
-    let mut rhs = Vec::with_capacity(6 * st.n_free);
-    let mut columns = Vec::with_capacity(st.n_free);
-    for (blocks, v) in cols {
-        rhs.extend_from_slice(v.as_slice());
-        columns.push(blocks);
-    }
     Reduced { columns, rhs }
 }
 
+/// The symmetric dense matrix of lower-triangle blocks.
+pub fn blocks_to_dense(st: &Structure, columns: &[Vec<Block>]) -> Mat<f64> {
+    let n = 6 * st.n_free;
+    let mut s = Mat::<f64>::zeros(n, n);
+    for (b, blocks) in columns.iter().enumerate() {
+        for (blk, &a) in blocks.iter().zip(st.column_rows.row(b)) {
+            for c in 0..6 {
+                for r in 0..6 {
+                    s[(6 * a + r, 6 * b + c)] = blk[(r, c)];
+                    s[(6 * b + c, 6 * a + r)] = blk[(r, c)];
+                }
+            }
+        }
+    }
+    s
+}
+
+/// Dense path: `S = B − Ẽ Ẽᵀ` with `Ẽ_k = E_k L_k`, `C_k⁻¹ = L_k L_kᵀ`, as one matrix product.
+pub fn reduce_dense<const D: usize>(
+    st: &Structure,
+    poses: PoseSystem,
+    blocks: &PointBlocks<D>,
+    lambda: f64,
+    abs_damping: f64,
+) -> (Mat<f64>, Vec<f64>) {
+    let n = 6 * st.n_free;
+    let rhs = reduced_rhs(st, &poses.g, blocks);
+    let mut columns = poses.columns;
+    for blocks in columns.iter_mut() {
+        damp(&mut blocks[0], lambda, abs_damping);
+    }
+    let mut s = blocks_to_dense(st, &columns);
+    let mut e_tilde = Mat::<f64>::zeros(n, D * blocks.points.len());
+    for (k, p) in blocks.points.iter().enumerate() {
+        let Some(l) = p.c_inv.cholesky().map(|c| c.l()) else { continue };
+        let e = blocks.e_of(st, k);
+        for (i, &slot) in st.point_slots.row(k).iter().enumerate() {
+            let el = e[i] * l;
+            for c in 0..D {
+                for r in 0..6 {
+                    e_tilde[(6 * slot + r, D * k + c)] = el[(r, c)];
+                }
+            }
+        }
+    }
+    matmul(s.as_mut(), Accum::Add, e_tilde.as_ref(), e_tilde.transpose(), -1.0, Par::Seq);
+    (s, rhs)
+}
+
 /// Point updates from the pose update (parallel over points).
-pub fn back_substitute<const D: usize>(st: &Structure, points: &[PointSystem<D>], dpose: &[f64]) -> Vec<SVector<f64, D>> {
-    (0..points.len())
+pub fn back_substitute<const D: usize>(st: &Structure, blocks: &PointBlocks<D>, dpose: &[f64]) -> Vec<SVector<f64, D>> {
+    (0..blocks.points.len())
         .into_par_iter()
         .map(|k| {
-            let p = &points[k];
+            let p = &blocks.points[k];
+            let e = blocks.e_of(st, k);
             let mut rhs = p.g;
             for (i, &s) in st.point_slots.row(k).iter().enumerate() {
                 let d = SVector::<f64, 6>::from_column_slice(&dpose[6 * s..6 * s + 6]);
-                rhs += p.e[i].transpose() * d;
+                rhs += e[i].transpose() * d;
             }
             -(p.c_inv * rhs)
         })

@@ -10,7 +10,7 @@ import numpy as np
 from ..eval.io import read_euroc
 from ..eval.trajectory import Trajectory
 from .calibration import load_calibration, parse_yaml
-from .sequence import SequenceReader, check_increasing, read_file_list
+from .sequence import SequenceReader, check_increasing, image_size, read_file_list
 
 __all__ = ["EuRoCSequence", "euroc_root"]
 
@@ -60,7 +60,8 @@ class EuRoCSequence(SequenceReader):
                     self.T_BS = np.array(data, dtype=np.float64).reshape(4, 4)
                 except (TypeError, ValueError):
                     raise ValueError(f"{sensor}: T_BS must hold 16 numbers") from None
-        camera = self._override_camera(default, None)
+        size = image_size(images[0]) if self._opt_intrinsics is not None else None
+        camera = self._override_camera(default, size)
         gt = None
         gt_csv = root / "state_groundtruth_estimate0" / "data.csv"
         if gt_csv.is_file():
