@@ -59,8 +59,10 @@ FUNCTIONS = {
 }
 
 
-def test_every_binding_is_covered():
-    exposed = {n for n in dir(core) if not n.startswith("_") and callable(getattr(core, n))}
+def test_every_geometry_binding_is_covered():
+    """Every Lie-group and projection binding is here (the solvers have their own tests)."""
+    prefixes = ("so3_", "se3_", "sim3_", "project_")
+    exposed = {n for n in dir(core) if n.startswith(prefixes) and callable(getattr(core, n))}
     assert exposed == set(FUNCTIONS)
 
 
