@@ -2,7 +2,7 @@
 //! Jacobians with respect to left perturbations of world-to-camera poses
 //! (`T_cw ← exp(δ) T_cw`, δ = [ρ, φ]; docs/conventions.md).
 
-use crate::lie::{hat, SE3};
+use crate::lie::SE3;
 use nalgebra::{Matrix2x3, Matrix3, SMatrix, Vector2, Vector3};
 
 pub type Matrix2x6 = SMatrix<f64, 2, 6>;
@@ -43,14 +43,6 @@ impl Pinhole {
     }
 }
 
-/// `dP/dδ = [w I, −[P]×]` for a homogeneous point `[P; w]` under `T ← exp(δ) T`.
-fn point_perturbation(p: &Vector3<f64>, w: f64) -> SMatrix<f64, 3, 6> {
-    let mut j = SMatrix::<f64, 3, 6>::zeros();
-    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&(w * Matrix3::identity()));
-    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&-hat(p));
-    j
-}
-
 /// Projection of a world point `X` into camera `T_cw`.
 #[derive(Clone, Copy, Debug)]
 pub struct PointProjection {
@@ -67,7 +59,7 @@ pub fn project_point(pose_cw: &SE3, k: &Pinhole, x: &Vector3<f64>) -> PointProje
     PointProjection {
         pixel,
         depth: p.z,
-        d_pose: dpi * point_perturbation(&p, 1.0),
+        d_pose: pose_jacobian(k, &p, 1.0),
         d_point: dpi * pose_cw.rot.matrix(),
     }
 }
@@ -158,7 +150,30 @@ pub fn project_inverse_depth_target(
         pixel,
         depth: p.z / inverse_depth,
         homogeneous_z: p.z,
-        d_target: dpi * point_perturbation(&p, inverse_depth),
+        d_target: pose_jacobian(k_target, &p, inverse_depth),
         d_inverse_depth: dpi * rel.translation,
     }
+}
+
+/// `dπ/dP · [w I, −[P]×]` in closed form (the hot path of every solver): with
+/// `x = Px/Pz`, `y = Py/Pz`, rows `fx [w/Pz (1, 0, −x), −xy, 1 + x², −y]` and
+/// `fy [w/Pz (0, 1, −y), −(1 + y²), xy, x]`.
+pub fn pose_jacobian(k: &Pinhole, p: &Vector3<f64>, w: f64) -> Matrix2x6 {
+    let iz = 1.0 / p.z;
+    let (x, y) = (p.x * iz, p.y * iz);
+    let (a, b) = (k.fx * w * iz, k.fy * w * iz);
+    Matrix2x6::new(
+        a,
+        0.0,
+        -a * x,
+        -k.fx * x * y,
+        k.fx * (1.0 + x * x),
+        -k.fx * y,
+        0.0,
+        b,
+        -b * y,
+        -k.fy * (1.0 + y * y),
+        k.fy * x * y,
+        k.fy * x,
+    )
 }
