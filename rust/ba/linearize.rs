@@ -2,7 +2,7 @@
 
 use super::problem::{Edge, Options, Points, Problem};
 use super::schur::Structure;
-use crate::camera::{project_inverse_depth_target, project_point, RelativePose};
+use crate::camera::{pose_jacobian, project_inverse_depth_target, RelativePose};
 use crate::lie::SE3;
 use nalgebra::{SMatrix, Vector2};
 use rayon::prelude::*;
@@ -85,15 +85,21 @@ pub fn linearize_edge(
             depth_ok = h != e.frame && rho > 0.0 && p.homogeneous_z > 0.0 && p.depth > opts.min_depth;
         }
         Points::World(x) => {
-            let p = project_point(&problem_poses[e.frame], k, &x[e.point]);
-            lin.residual = p.pixel - e.target;
-            lin.d_target = p.d_pose;
-            for r in 0..2 {
+            let (r, t) = match rel {
+                Some(c) => (c.rotation, c.translation),
+                None => (problem_poses[e.frame].rot.matrix(), problem_poses[e.frame].t),
+            };
+            let pc = r * x[e.point] + t;
+            let (pixel, dpi) = k.project(&pc);
+            lin.residual = pixel - e.target;
+            lin.d_target = pose_jacobian(k, &pc, 1.0);
+            let d_point = dpi * r;
+            for row in 0..2 {
                 for c in 0..3 {
-                    lin.d_point[r * 3 + c] = p.d_point[(r, c)];
+                    lin.d_point[row * 3 + c] = d_point[(row, c)];
                 }
             }
-            depth_ok = p.depth > opts.min_depth;
+            depth_ok = pc.z > opts.min_depth;
         }
     }
     let finite = lin.residual.x.is_finite() && lin.residual.y.is_finite();
@@ -117,7 +123,17 @@ pub fn pair_adjoints(poses: &[SE3], points: &Points, st: &Structure) -> Vec<Rela
         Points::InverseDepth { .. } => {
             st.pairs.par_iter().map(|&(h, t)| RelativePose::new(&poses[h], &poses[t])).collect()
         }
-        Points::World(_) => Vec::new(),
+        // World points: the pair (t, t) carries the camera's own rotation matrix and
+        // translation (its adjoint is unused).
+        Points::World(_) => st
+            .pairs
+            .par_iter()
+            .map(|&(_, t)| RelativePose {
+                rotation: poses[t].rot.matrix(),
+                translation: poses[t].t,
+                adjoint: nalgebra::Matrix6::zeros(),
+            })
+            .collect(),
     }
 }
 

@@ -75,11 +75,14 @@ def window_problem(
     outlier_ratio: float = 0.0,
     pose_noise: tuple = (0.07, 0.025),
     depth_noise: float = 0.1,
+    visible_only: bool = True,
     seed: int = 0,
 ) -> tuple[WindowProblem, WindowProblem]:
     """A VO window with anchored inverse depths: (ground truth, perturbed start).
 
-    Every point is observed by every other frame of the window (DPVO's dense window).
+    Every point is observed by every other frame of the window (DPVO's dense window) where
+    it is visible: at least 0.5 m in front of the camera and inside the 640×480 image
+    (``visible_only=False`` keeps every observation, behind the camera included).
     """
     rng = np.random.default_rng(seed)
     k = DEFAULT_INTRINSICS
@@ -92,7 +95,10 @@ def window_problem(
     pts, frames = pts.ravel(), frames.ravel()
     keep = hosts[pts] != frames
     pts, frames = pts[keep], frames[keep]
-    pix = _core.project_inverse_depth(poses[hosts[pts]], poses[frames], k, k, uv[pts], inv[pts])[0]
+    pix, depth = _core.project_inverse_depth(poses[hosts[pts]], poses[frames], k, k, uv[pts], inv[pts])[:2]
+    if visible_only:
+        vis = (depth > 0.5) & (pix[:, 0] >= 0) & (pix[:, 0] < IMAGE_SIZE[0]) & (pix[:, 1] >= 0) & (pix[:, 1] < IMAGE_SIZE[1])
+        pts, frames, pix = pts[vis], frames[vis], pix[vis]
     targets = pix + rng.normal(scale=noise_px, size=pix.shape) if noise_px > 0 else pix.copy()
     outliers = rng.uniform(size=len(pts)) < outlier_ratio
     targets[outliers] += rng.normal(scale=30.0, size=(int(outliers.sum()), 2))
