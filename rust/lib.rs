@@ -6,7 +6,11 @@
 pub mod ba;
 pub mod camera;
 pub mod error;
+pub mod keyframe;
 pub mod lie;
+pub mod pnp;
+pub mod posegraph;
+pub mod twoview;
 
 #[cfg(feature = "python")]
 mod py;

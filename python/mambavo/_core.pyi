@@ -7,6 +7,8 @@ wrong dtype) or ValueError (shape, emptiness, contiguity, NaN/inf, non-unit quat
 scale or focal length <= 0), naming the argument. Conventions: docs/conventions.md.
 """
 
+from __future__ import annotations
+
 import numpy as np
 import numpy.typing as npt
 
@@ -60,3 +62,138 @@ def project_inverse_depth(
 ) -> list[F64]:
     """Returns [pixels (N,2), depth (N,), homogeneous_z (N,), d_host (N,2,6),
     d_target (N,2,6), d_inverse_depth (N,2)]."""
+
+def bundle_adjust(
+    poses_cw: F64,
+    intrinsics: F64,
+    n_fixed: int,
+    edge_points: npt.NDArray[np.int64],
+    edge_frames: npt.NDArray[np.int64],
+    targets: F64,
+    weights: F64,
+    huber: F64 | None = None,
+    *,
+    inverse_depth: F64 | None = None,
+    point_hosts: npt.NDArray[np.int64] | None = None,
+    host_pixels: F64 | None = None,
+    points: F64 | None = None,
+    max_iterations: int = 20,
+    initial_lambda: float = 1e-4,
+    function_tolerance: float = 1e-10,
+    step_tolerance: float = 1e-12,
+    min_depth: float = 1e-3,
+    max_residual: float = ...,
+    linear_solver: str = "auto",
+    return_jacobians: bool = False,
+) -> dict:
+    """Levenberg–Marquardt BA; see `mambavo.solvers.bundle_adjust` for the documented API.
+    Returns poses_cw, inverse_depth or points, residuals, active, robust_weight,
+    initial_cost, final_cost, iterations, status and, on request, d_host, d_target, d_point."""
+
+# Geometric solvers (rust/pnp/, rust/twoview.rs). Private: the documented API is
+# mambavo.solvers (pnp_ransac, relative_pose, triangulate), which converts the inputs and
+# wraps these dicts in dataclasses. Poses [tx ty tz qx qy qz qw]; intrinsics (4,)
+# [fx fy cx cy]; scalar arguments are validated by the core (ValueError).
+def _pnp_ransac(
+    points3d: F64,
+    points2d: F64,
+    intrinsics: F64,
+    threshold_px: float,
+    confidence: float,
+    max_iterations: int,
+    min_iterations: int,
+    min_inliers: int | None,
+    seed: int,
+    refine: bool,
+) -> dict:
+    """Returns {pose_cw (7,) world-to-camera (NaN on failure), inliers (N,) bool,
+    num_inliers, iterations, score (MSAC cost, px²), status}."""
+
+def _relative_pose(
+    points1: F64,
+    points2: F64,
+    intrinsics: F64,
+    intrinsics2: F64 | None,
+    threshold_px: float,
+    confidence: float,
+    max_iterations: int,
+    min_iterations: int,
+    min_inliers: int | None,
+    seed: int,
+    refine: bool,
+    homography_ratio: float,
+    min_parallax_deg: float,
+    min_point_parallax_deg: float,
+    min_triangulated: int,
+    max_reprojection_px: float | None,
+) -> dict:
+    """Returns {pose_21 (7,) x2 = R x1 + t with |t| = 1, model, inliers, num_inliers,
+    points3d (N,3), triangulated, num_triangulated, parallax_deg, enough_parallax,
+    ambiguous, score_essential, score_homography, homography_ratio, iterations, status}."""
+
+def _triangulate(
+    points1: F64,
+    points2: F64,
+    pose1_cw: F64,
+    pose2_cw: F64,
+    intrinsics: F64,
+    intrinsics2: F64 | None,
+    max_reprojection_px: float,
+    min_parallax_deg: float,
+    refine: bool,
+) -> dict:
+    """Returns {points3d (N,3) world, valid (N,) bool, parallax_deg, depth1, depth2,
+    reprojection_px} (each (N,))."""
+
+# --- pose graphs (rust/py/posegraph.rs); see mambavo.solvers.posegraph for the documented API
+def optimize_pose_graph(
+    poses: F64,
+    edges_i: npt.NDArray[np.int64],
+    edges_j: npt.NDArray[np.int64],
+    measurements: F64,
+    information: F64,
+    fixed: npt.NDArray[np.int64],
+    *,
+    kind: str = "se3",
+    robust: str | None = None,
+    robust_threshold: float = 1.0,
+    max_iterations: int = 100,
+    initial_lambda: float = 1e-8,
+    function_tolerance: float = 1e-12,
+    gradient_tolerance: float = 0.0,
+    step_tolerance: float = 1e-12,
+    linear_solver: str = "auto",
+    initialization: str = "given",
+    information_policy: str = "reject",
+    repair_floor: float = 1e-6,
+) -> dict:
+    """Returns poses, initial_cost, final_cost, iterations, accepted, status, edge_chi2,
+    robust_weight, outliers and repaired."""
+
+def pose_graph_cost(
+    poses: F64,
+    edges_i: npt.NDArray[np.int64],
+    edges_j: npt.NDArray[np.int64],
+    measurements: F64,
+    information: F64,
+    *,
+    kind: str = "se3",
+    robust: str | None = None,
+    robust_threshold: float = 1.0,
+) -> tuple[float, F64]:
+    """Returns (½ Σ ρ(eᵀΩe), eᵀΩe per edge)."""
+
+def read_g2o(path: str, *, information_policy: str = "reject", repair_floor: float = 1e-6) -> dict:
+    """Returns kind, ids, poses, edges_ij, measurements, information, fixed, repaired."""
+
+def write_g2o(
+    path: str,
+    kind: str,
+    ids: npt.NDArray[np.int64],
+    poses: F64,
+    edges_i: npt.NDArray[np.int64],
+    edges_j: npt.NDArray[np.int64],
+    measurements: F64,
+    information: F64,
+    fixed: npt.NDArray[np.int64],
+) -> None: ...

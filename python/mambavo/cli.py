@@ -1,4 +1,4 @@
-"""The `mambavo` command line: `mambavo selfcheck | eval ...`.
+"""The `mambavo` command line: `mambavo selfcheck | eval | run | demo ...`.
 
 Subcommands import their modules lazily, so `mambavo --help` stays fast.
 """
@@ -22,6 +22,18 @@ def _eval(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _run(args: argparse.Namespace) -> int:
+    from mambavo.run_cli import run_command
+
+    return run_command(args)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from mambavo.run_cli import demo_command
+
+    return demo_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mambavo import __version__
 
@@ -38,6 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(ev)
     ev.set_defaults(handler=_eval)
+
+    from mambavo.run_cli import add_demo_arguments, add_run_arguments
+
+    run = sub.add_parser("run", help="visual odometry on a sequence (trajectory, ATE/RPE)")
+    add_run_arguments(run)
+    run.set_defaults(handler=_run)
+    demo = sub.add_parser("demo", help="visual odometry on a synthetic sequence made on the fly")
+    add_demo_arguments(demo)
+    demo.set_defaults(handler=_demo)
     return parser
 
 

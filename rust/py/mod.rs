@@ -2,13 +2,19 @@
 //! No algorithm lives here.
 
 mod ba;
+mod geometric;
+mod keyframe;
 mod lie;
+mod posegraph;
 pub mod validate;
 
 use pyo3::prelude::*;
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     lie::register(m)?;
+    geometric::register(m)?;
     ba::register(m)?;
+    posegraph::register(m)?;
+    keyframe::register(m)?;
     Ok(())
 }

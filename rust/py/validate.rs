@@ -280,3 +280,21 @@ pub fn index_array(
         })
         .collect()
 }
+
+/// Validates a single row of `len` float64 values (shape `(len,)`, e.g. intrinsics or a
+/// pose), with the checks of `float_rows`.
+pub fn float_row(obj: &Bound<'_, PyAny>, name: &str, len: usize) -> PyResult<Vec<f64>> {
+    let rows = float_rows(obj, name, &[len], true)?;
+    if rows.batched {
+        return Err(PyValueError::new_err(format!(
+            "{name} must have shape ({len},), got ({}, {len})",
+            rows.n
+        )));
+    }
+    Ok(rows.data)
+}
+
+/// A boolean mask as a 1-D numpy array.
+pub fn to_numpy_bool<'py>(py: Python<'py>, data: Vec<bool>) -> Bound<'py, numpy::PyArray1<bool>> {
+    data.into_pyarray(py)
+}

@@ -1,0 +1,353 @@
+"""The one configuration of the odometry: nested dataclasses and named presets.
+
+Every script and the command line build their settings from here, so no flag is copied::
+
+    from mambavo.config import Config
+
+    cfg = Config.from_preset("default")                         # the paper's settings
+    cfg = Config.from_preset("fast", frontend="orb")            # a front end by name
+    cfg = Config.from_preset("accurate", ba__iterations=12)     # section__field = value
+    cfg = Config.from_preset("default", keyframe={"window": 8}) # a section from a mapping
+    cfg2 = cfg.replace(refine="none")
+
+Overrides: a top-level field (``refine``, ``loop_closure``, ``seed``), a whole section
+(a dataclass instance or a mapping of its fields), ``section__field=value``, or the
+shortcut ``frontend="klt" | "orb" | "sift" | "learned"`` (the front end's name). Unknown
+names and invalid values raise ``ValueError`` naming them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+__all__ = [
+    "Config", "FrontendConfig", "InitConfig", "TrackingConfig", "KeyframeConfig",
+    "MappingConfig", "BAConfig", "PRESETS", "FRONTENDS", "REFINEMENTS",
+]
+
+FRONTENDS = ("klt", "orb", "sift", "learned")
+REFINEMENTS = ("none", "gmm")
+
+
+def _check(cond: bool, name: str, expected: str, value: Any) -> None:
+    if not cond:
+        raise ValueError(f"config {name}: expected {expected}, got {value!r}")
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0,
+               f"{type(obj).__name__}.{n}", "a number > 0", v)
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
+               f"{type(obj).__name__}.{n}", "a number >= 0", v)
+
+
+def _integers(obj: Any, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _check(isinstance(v, int) and not isinstance(v, bool), f"{type(obj).__name__}.{n}",
+               "an integer", v)
+
+
+@dataclass
+class FrontendConfig:
+    """Feature front end (``mambavo.frontends``)."""
+
+    #: ``klt`` (Shi-Tomasi + pyramidal Lucas-Kanade), ``orb``, ``sift`` or ``learned`` (GIM).
+    name: str = "klt"
+    #: Features kept per keyframe (tracked + newly detected).
+    max_features: int = 1000
+    #: Minimum distance between features in pixels.
+    min_distance: int = 8
+    #: Shi-Tomasi quality level (relative to the strongest corner).
+    quality: float = 0.001
+    #: Lucas-Kanade window (pixels, odd) and pyramid levels above the image.
+    win_size: int = 21
+    pyramid_levels: int = 4
+    #: Forward-backward consistency threshold of KLT tracks (pixels).
+    fb_threshold: float = 1.0
+    #: KLT: normalise each image's mean and contrast (robust to exposure changes).
+    normalise: bool = True
+    #: KLT: refine each track against the keyframe image it was detected in (no drift).
+    anchor_refine: bool = False
+    #: Lowe's ratio test of descriptor matching (ORB, SIFT).
+    ratio: float = 0.8
+    #: Border (pixels) inside which features are not kept.
+    border: int = 8
+    #: Refine new corners to sub-pixel accuracy (cv2.cornerSubPix).
+    subpixel: bool = True
+
+    def validate(self) -> None:
+        _check(self.name in FRONTENDS, "frontend.name", f"one of {FRONTENDS}", self.name)
+        _integers(self, "max_features", "min_distance", "win_size", "pyramid_levels", "border")
+        _positive(self, "max_features", "min_distance", "quality", "win_size", "fb_threshold")
+        _non_negative(self, "pyramid_levels", "border")
+        _check(self.win_size % 2 == 1 and self.win_size >= 5, "frontend.win_size",
+               "an odd integer >= 5", self.win_size)
+        _check(0 < self.ratio <= 1, "frontend.ratio", "a number in (0, 1]", self.ratio)
+        _check(self.quality < 1, "frontend.quality", "a number in (0, 1)", self.quality)
+
+
+@dataclass
+class InitConfig:
+    """Monocular bootstrap by the two-view solver."""
+
+    #: Median parallax (degrees) the two-view solver must report.
+    min_parallax_deg: float = 1.0
+    #: Triangulated points the bootstrap needs.
+    min_triangulated: int = 50
+    #: Sampson-error threshold of the essential/homography RANSAC (pixels).
+    threshold_px: float = 1.0
+    #: Frames to wait for parallax before the reference frame is replaced.
+    max_frames: int = 40
+    #: Common tracks below which the reference frame is replaced.
+    min_tracks: int = 60
+
+    def validate(self) -> None:
+        _integers(self, "min_triangulated", "max_frames", "min_tracks")
+        _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
+                  "min_tracks")
+
+
+@dataclass
+class TrackingConfig:
+    """Per-frame pose: PnP-RANSAC on the map points, and the loss rules."""
+
+    #: PnP-RANSAC inlier threshold (pixels).
+    pnp_threshold_px: float = 3.0
+    #: Inliers below which a frame is not placed (tracking is lost).
+    min_inliers: int = 20
+    #: Consecutive frames without a pose after which the map is re-initialised.
+    max_lost_frames: int = 4
+    #: When PnP fails but the tracks to the reference keyframe are good, place the frame
+    #: by the two-view solver (scale from the shared map points or the recent motion).
+    two_view_recovery: bool = True
+    #: Epipolar (Sampson) threshold in pixels for tracks without a map point.
+    epipolar_threshold_px: float = 3.0
+    #: Frames whose grey levels vary less than this (std) are featureless (black/white).
+    min_image_std: float = 2.0
+
+    def validate(self) -> None:
+        _integers(self, "min_inliers", "max_lost_frames")
+        _positive(self, "pnp_threshold_px", "min_inliers", "max_lost_frames",
+                  "epipolar_threshold_px")
+        _non_negative(self, "min_image_std")
+        _check(self.min_inliers >= 6, "tracking.min_inliers", "an integer >= 6",
+               self.min_inliers)
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe policy and window (paper §4): parallax > 30 px, or none of the last 3."""
+
+    parallax_px: float = 30.0
+    max_skipped: int = 3
+    #: Optional extra rule: keyframe when fewer than this fraction of the last keyframe's
+    #: features are tracked (0 disables it; the paper has only the two rules above).
+    min_tracked_ratio: float = 0.0
+    #: Keyframes in the sliding window (W).
+    window: int = 10
+
+    def validate(self) -> None:
+        _integers(self, "max_skipped", "window")
+        _positive(self, "parallax_px", "max_skipped")
+        _check(self.window >= 3, "keyframe.window", "an integer >= 3", self.window)
+        _check(0 <= self.min_tracked_ratio <= 1, "keyframe.min_tracked_ratio",
+               "a number in [0, 1]", self.min_tracked_ratio)
+
+
+@dataclass
+class MappingConfig:
+    """Point creation (triangulation) and pruning."""
+
+    #: Parallax (degrees) a track needs between its host and a later keyframe.
+    min_parallax_deg: float = 0.5
+    #: Reprojection error bound of a new point in both views (pixels).
+    max_reprojection_px: float = 3.0
+    #: Tracks without enough parallax become points at the host's median depth, refined
+    #: by the window BA (DPVO's initialisation); they keep the rotation through turns.
+    immature_points: bool = False
+    #: BA weight of an immature point's observations, relative to a mature one's.
+    immature_weight: float = 0.1
+    #: A depth input is trusted within this range (metres).
+    min_depth: float = 0.05
+    max_depth: float = 80.0
+
+    def validate(self) -> None:
+        _positive(self, "min_parallax_deg", "max_reprojection_px", "min_depth", "max_depth",
+                  "immature_weight")
+        _check(self.max_depth > self.min_depth, "mapping.max_depth", "> mapping.min_depth",
+               self.max_depth)
+
+
+@dataclass
+class BAConfig:
+    """Window bundle adjustment (Rust, `mambavo.solvers.bundle_adjust`)."""
+
+    #: Levenberg-Marquardt iterations per keyframe.
+    iterations: int = 6
+    #: Huber threshold on the whitened residual (pixels).
+    huber_px: float = 1.5
+    #: Oldest window keyframes held fixed (2 fixes the monocular gauge: pose and scale).
+    n_fixed: int = 2
+    #: Edges with a residual above this after BA are removed (pixels).
+    outlier_px: float = 3.0
+
+    def validate(self) -> None:
+        _integers(self, "iterations", "n_fixed")
+        _positive(self, "iterations", "huber_px", "outlier_px")
+        _check(self.n_fixed in (1, 2), "ba.n_fixed", "1 or 2", self.n_fixed)
+
+
+_SECTIONS: Dict[str, type] = {
+    "frontend": FrontendConfig,
+    "init": InitConfig,
+    "tracking": TrackingConfig,
+    "keyframe": KeyframeConfig,
+    "mapping": MappingConfig,
+    "ba": BAConfig,
+}
+
+
+@dataclass
+class Config:
+    """The whole odometry configuration. Build it with :meth:`from_preset`."""
+
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    ba: BAConfig = field(default_factory=BAConfig)
+    #: ``none`` (robust BA with the matcher's weights) or ``gmm`` (the Geometric Mamba
+    #: Module's refinement; needs the networks).
+    refine: str = "none"
+    #: MambaVO++ loop closure (not implemented yet).
+    loop_closure: bool = False
+    #: Seed of every random choice (RANSAC): same input and seed, same output.
+    seed: int = 0
+    #: The preset this configuration was built from (informational).
+    preset: str = "default"
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        for name, cls in _SECTIONS.items():
+            section = getattr(self, name)
+            _check(isinstance(section, cls), name, cls.__name__, section)
+            section.validate()
+        _check(self.refine in REFINEMENTS, "refine", f"one of {REFINEMENTS}", self.refine)
+        _check(isinstance(self.loop_closure, bool), "loop_closure", "a bool", self.loop_closure)
+        _check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0,
+               "seed", "an integer >= 0", self.seed)
+
+    # --- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_preset(cls, name: str = "default", **overrides: Any) -> "Config":
+        """The named preset (see :data:`PRESETS`) with ``overrides`` applied."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; expected one of {tuple(PRESETS)}")
+        cfg = PRESETS[name]()
+        cfg.preset = name
+        return cfg.replace(**overrides) if overrides else cfg
+
+    def replace(self, **overrides: Any) -> "Config":
+        """A copy with ``overrides`` applied (same rules as :meth:`from_preset`)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        values = {k: (dataclasses.replace(v) if is_dataclass(v) else v)
+                  for k, v in values.items()}
+        nested: Dict[str, Dict[str, Any]] = {}
+        for key, value in overrides.items():
+            if "__" in key:
+                section, sub = key.split("__", 1)
+                if section not in _SECTIONS:
+                    raise ValueError(f"unknown config section {section!r} in {key!r}; "
+                                     f"expected one of {tuple(_SECTIONS)}")
+                nested.setdefault(section, {})[sub] = value
+            elif key in _SECTIONS:
+                cls_ = _SECTIONS[key]
+                if isinstance(value, cls_):
+                    values[key] = dataclasses.replace(value)
+                elif key == "frontend" and isinstance(value, str):
+                    nested.setdefault("frontend", {})["name"] = value
+                elif isinstance(value, Mapping):
+                    nested.setdefault(key, {}).update(value)
+                else:
+                    raise ValueError(f"config {key}: expected a {cls_.__name__} or a mapping "
+                                     f"of its fields, got {value!r}")
+            elif key in values:
+                values[key] = value
+            else:
+                raise ValueError(f"unknown config option {key!r}; expected one of "
+                                 f"{tuple(values)} or section__field")
+        for section, changes in nested.items():
+            names = {f.name for f in fields(_SECTIONS[section])}
+            for sub in changes:
+                if sub not in names:
+                    raise ValueError(f"unknown option {section}.{sub}; {section} has "
+                                     f"{tuple(sorted(names))}")
+            values[section] = dataclasses.replace(values[section], **changes)
+        return Config(**values)
+
+    # --- conversion -----------------------------------------------------------------------
+    def to_dict(self) -> Dict[str, Any]:
+        """Plain nested mapping (JSON-serialisable)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Config":
+        """Inverse of :meth:`to_dict` (missing fields take the defaults)."""
+        d = dict(d)
+        preset = d.pop("preset", "default")
+        cfg = cls.from_preset(preset if preset in PRESETS else "default")
+        return cfg.replace(**d)
+
+
+def _default() -> Config:
+    return Config()
+
+
+def _fast() -> Config:
+    return Config(
+        frontend=FrontendConfig(max_features=300, min_distance=18, win_size=15,
+                                pyramid_levels=3, subpixel=False),
+        ba=BAConfig(iterations=4),
+    )
+
+
+def _accurate() -> Config:
+    return Config(
+        frontend=FrontendConfig(max_features=900, min_distance=10, win_size=21,
+                                pyramid_levels=4, fb_threshold=0.7),
+        tracking=TrackingConfig(pnp_threshold_px=2.5),
+        ba=BAConfig(iterations=10, huber_px=1.2),
+    )
+
+
+#: Named presets: functions returning a fresh :class:`Config`.
+PRESETS = {"default": _default, "fast": _fast, "accurate": _accurate}
+
+
+def preset_names() -> Tuple[str, ...]:
+    return tuple(PRESETS)
+
+
+def describe(cfg: Optional[Config] = None) -> str:
+    """One line per option, for logs."""
+    cfg = cfg or Config()
+    lines = []
+    for k, v in cfg.to_dict().items():
+        if isinstance(v, dict):
+            lines.extend(f"{k}.{kk} = {vv!r}" for kk, vv in v.items())
+        else:
+            lines.append(f"{k} = {v!r}")
+    return "\n".join(lines)

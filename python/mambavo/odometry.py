@@ -1,0 +1,940 @@
+"""Monocular visual odometry: ``Odometry().track(frame)`` end to end (paper §3-4).
+
+Per frame (DESIGN §3): validate the input (and undistort); the front end matches the
+frame against the newest keyframe (or tracks it frame to frame, KLT); PnP-RANSAC on the
+map points gives the pose (a depth input, when given, makes points at once); while there
+is no map, the two-view solver bootstraps one as soon as it reports enough parallax;
+keyframes create points (triangulation or depth), run the window BA (Rust) and slide the
+window (W = 10). A frame that is not a keyframe keeps only its pose relative to its
+reference keyframe, so :meth:`Odometry.finish` returns every frame's pose after the
+keyframes were refined, as DPVO does.
+
+Tracking loss (too few PnP inliers, repeated BA failures) is detected: after
+``tracking.max_lost_frames`` frames without a pose the map is re-initialised and the
+trajectory continues from the last pose (the new map's scale is matched to the recent
+motion). No output is ever NaN; frames that could not be placed are reported.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .config import Config
+from .data.camera import Camera
+from .eval.trajectory import Trajectory
+from .frontends import Observations, make_matcher
+from .frontends.base import MotionHint, empty_observations
+from .graph import PointFrameGraph, write_ply
+from .vo_geometry import (interpolate_pose, invert, orthonormalise, sampson_distance,
+                          solve_pnp, solve_two_view, solver_backend, to_pose7)
+from .vo_geometry import project as project_points
+
+__all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
+
+INITIALISING, TRACKING, LOST, RECOVERED = "initialising", "tracking", "lost", "recovered"
+#: The tracking status of a frame.
+STATUSES = (INITIALISING, TRACKING, LOST, RECOVERED)
+
+_GMM_UNAVAILABLE = (
+    "refine='gmm' needs the Geometric Mamba Module (paper §3.2, issue 6), which is not part "
+    "of this installation yet; use refine='none' (robust BA with the matcher's weights)")
+_LOOP_UNAVAILABLE = ("loop closure (MambaVO++, issue 9) is not implemented yet; run "
+                     "without loop_closure")
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """What :meth:`Odometry.track` returns for one frame.
+
+    ``pose`` is ``T_wc`` as ``[tx ty tz qx qy qz qw]`` — always finite. When ``placed`` is
+    False (status ``initialising`` or ``lost``) it is only a prediction (the last pose,
+    or the constant-velocity extrapolation); frames of the bootstrap are placed later and
+    :meth:`Odometry.finish` has their final poses.
+    """
+
+    index: int
+    timestamp: float
+    pose: np.ndarray
+    is_keyframe: bool
+    status: str
+    num_inliers: int
+    placed: bool
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class FrameReport:
+    """A frame that was not placed (or was rejected), and why."""
+
+    index: int
+    timestamp: float
+    reason: str
+
+
+@dataclass
+class OdometryResult:
+    """The result of :meth:`Odometry.finish`.
+
+    ``trajectory`` holds every accepted frame in input order (``T_wc``); a frame that
+    could not be placed gets a pose interpolated between its placed neighbours and is
+    listed in ``not_placed`` (``placed[i]`` False). ``rejected`` lists inputs refused by
+    validation (bad timestamps), which have no place in a trajectory.
+    """
+
+    trajectory: Trajectory
+    placed: np.ndarray
+    statuses: List[str]
+    keyframe_indices: np.ndarray
+    keyframes: Optional[Trajectory]
+    points: np.ndarray
+    colors: np.ndarray
+    not_placed: List[FrameReport]
+    rejected: List[FrameReport]
+    stats: Dict[str, Any]
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.placed)
+
+    def placed_trajectory(self) -> Trajectory:
+        """Only the frames that were placed."""
+        m = self.trajectory.matrices[self.placed]
+        ts = self.trajectory.timestamps[self.placed]
+        return Trajectory(m, ts, name=self.trajectory.name)
+
+    def save_ply(self, path) -> None:
+        write_ply(path, self.points, self.colors)
+
+    def write_trajectory(self, path, format: str = "tum") -> None:
+        from .eval.io import write_trajectory
+
+        write_trajectory(path, self.trajectory, format)
+
+
+@dataclass
+class _Frame:
+    index: int
+    timestamp: float
+    kind: str = "unplaced"             # keyframe | relative | pending | unplaced
+    ref: int = -1                      # reference keyframe (relative frames)
+    T_rel: Optional[np.ndarray] = None # T_cw(frame) = T_rel @ T_cw(ref)
+    status: str = INITIALISING
+    reason: str = ""
+    obs: Optional[Observations] = None # kept while pending (placed after the bootstrap)
+    T_guess: Optional[np.ndarray] = None
+
+
+def _as_camera(camera, shape) -> Camera:
+    if isinstance(camera, Camera):
+        return camera
+    if camera is None:
+        raise ValueError("Odometry needs a camera: camera=Camera(...) or camera=[fx, fy, cx, "
+                         "cy] (e.g. load_sequence(path).camera)")
+    arr = np.asarray(camera, dtype=np.float64)
+    if arr.shape == (3, 3):
+        return Camera.from_K(arr, shape[1], shape[0])
+    if arr.shape == (4,):
+        return Camera(tuple(arr), shape[1], shape[0])
+    raise ValueError(f"camera must be a Camera, [fx, fy, cx, cy] or a 3x3 K, got shape "
+                     f"{arr.shape}")
+
+
+class Odometry:
+    """Monocular (optionally RGB-D) visual odometry.
+
+    Args:
+        config: a :class:`mambavo.config.Config`; default ``Config.from_preset(preset)``.
+        preset: the preset name when ``config`` is None (``default``, ``fast``,
+            ``accurate``).
+        camera: a :class:`mambavo.data.Camera`, or intrinsics ``[fx, fy, cx, cy]`` / a 3x3
+            K (the image size is then taken from the first frame). Distorted cameras are
+            undistorted to their pinhole model.
+        **overrides: config overrides (see :meth:`Config.from_preset`), e.g.
+            ``frontend="orb"``, ``ba__iterations=4``.
+    """
+
+    def __init__(self, config: Optional[Config] = None, *, preset: str = "default",
+                 camera: Union[Camera, Sequence[float], np.ndarray, None] = None,
+                 **overrides: Any):
+        if config is None:
+            config = Config.from_preset(preset, **overrides)
+        elif overrides:
+            config = config.replace(**overrides)
+        if not isinstance(config, Config):
+            raise TypeError(f"config must be a mambavo.config.Config, got "
+                            f"{type(config).__name__}")
+        if config.refine == "gmm":
+            raise NotImplementedError(_GMM_UNAVAILABLE)
+        if config.loop_closure:
+            raise NotImplementedError(_LOOP_UNAVAILABLE)
+        self.config = config
+        self.matcher = make_matcher(config.frontend)
+        self.graph: Optional[PointFrameGraph] = None
+        self._camera_arg = camera
+        self.camera: Optional[Camera] = None
+        if camera is not None and not (isinstance(camera, (list, tuple, np.ndarray))):
+            self._set_camera(_as_camera(camera, None))
+        elif isinstance(camera, (list, tuple, np.ndarray)):
+            # Validate the numbers now; the size comes with the first frame.
+            arr = np.asarray(camera, dtype=np.float64)
+            if arr.shape == (4,):
+                Camera(tuple(arr), 1, 1)
+            elif arr.shape == (3, 3):
+                Camera.from_K(arr, 1, 1)
+            else:
+                raise ValueError(f"camera must be a Camera, [fx, fy, cx, cy] or a 3x3 K, got "
+                                 f"shape {arr.shape}")
+        self._frames: List[_Frame] = []
+        self._rejected: List[FrameReport] = []
+        self._last_ts: Optional[float] = None
+        self._channels: Optional[int] = None
+        self._warned_channels = False
+        self._state = INITIALISING
+        self._init_ref: Optional[Dict[str, Any]] = None
+        self._lost_count = 0
+        self._ba_failures = 0
+        self._recovering = False
+        self._anchor: Optional[np.ndarray] = None     # T_cw the next map starts from
+        self._anchor_speed: Optional[float] = None    # per-frame motion before the loss
+        self._last_placed: List[Tuple[int, np.ndarray]] = []  # (index, T_cw), newest last
+        self._matcher_T: Optional[np.ndarray] = None  # T_cw of the matcher's last frame
+        self._stats: Dict[str, Any] = dict(reinitialisations=0, ba_runs=0, ba_failures=0,
+                                           keyframes=0, backend=solver_backend())
+
+    # --- set-up -----------------------------------------------------------------------------
+    def _set_camera(self, camera: Camera) -> None:
+        self.camera = camera
+        self._undistort = None
+        if camera.is_distorted:
+            pin = camera.pinhole()
+            self._undistort = camera.undistorter(pin)
+            self.K = np.array(pin.intrinsics, dtype=np.float64)
+        else:
+            self.K = np.array(camera.intrinsics, dtype=np.float64)
+        kc = self.config.keyframe
+        self.graph = PointFrameGraph(self.K, window=kc.window, parallax_px=kc.parallax_px,
+                                     max_skipped=kc.max_skipped,
+                                     min_tracked_ratio=kc.min_tracked_ratio)
+
+    # --- input validation -------------------------------------------------------------------
+    def _check_timestamp(self, timestamp) -> float:
+        if timestamp is None:
+            return 0.0 if self._last_ts is None else self._last_ts + 1.0
+        if isinstance(timestamp, (bool, np.bool_)) or not isinstance(
+                timestamp, (int, float, np.integer, np.floating)):
+            raise TypeError(f"timestamp must be a number (seconds), got "
+                            f"{type(timestamp).__name__}")
+        ts = float(timestamp)
+        if not math.isfinite(ts):
+            raise ValueError(f"timestamp must be finite, got {ts!r}")
+        if self._last_ts is not None and ts <= self._last_ts:
+            what = "duplicate" if ts == self._last_ts else "decreasing"
+            raise ValueError(f"{what} timestamp {ts!r}: frame {len(self._frames)} must come "
+                             f"after the previous frame's {self._last_ts!r}")
+        return ts
+
+    def _check_image(self, image) -> Tuple[np.ndarray, np.ndarray]:
+        """Returns (gray uint8 H x W, colour uint8 H x W x 3 RGB)."""
+        import cv2
+
+        if not isinstance(image, np.ndarray):
+            raise TypeError(f"image must be a numpy array (H x W or H x W x 3), got "
+                            f"{type(image).__name__}")
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[..., 0]
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (3, 4)):
+            raise ValueError(f"image must be H x W (grey) or H x W x 3 (colour), got shape "
+                             f"{image.shape}")
+        if image.size == 0:
+            raise ValueError("image is empty")
+        if image.dtype == np.uint8:
+            img = image
+        elif image.dtype == np.uint16:
+            img = (image >> 8).astype(np.uint8)
+        elif np.issubdtype(image.dtype, np.floating):
+            if not np.all(np.isfinite(image)):
+                raise ValueError("image contains NaN or inf")
+            scale = 255.0 if float(image.max(initial=0.0)) <= 1.0 else 1.0
+            img = np.clip(image * scale, 0, 255).astype(np.uint8)
+        else:
+            raise TypeError(f"image must be uint8 (or uint16, or float in [0, 1]), got "
+                            f"{image.dtype}")
+        if img.ndim == 3 and img.shape[2] == 4:
+            img = np.ascontiguousarray(img[..., :3])
+        h, w = img.shape[:2]
+        if self.camera is None:
+            self._set_camera(_as_camera(self._camera_arg, (h, w)))
+        cam = self.camera
+        if (w, h) != (cam.width, cam.height):
+            raise ValueError(f"frame {len(self._frames)} is {w}x{h} but the camera is "
+                             f"{cam.width}x{cam.height}; every frame must have the "
+                             "calibrated size")
+        channels = 1 if img.ndim == 2 else 3
+        if self._channels is None:
+            self._channels = channels
+        elif channels != self._channels and not self._warned_channels:
+            self._warned_channels = True
+            warnings.warn(f"frame {len(self._frames)} is {'grey' if channels == 1 else 'colour'}"
+                          f" but the sequence started {'grey' if self._channels == 1 else 'colour'};"
+                          " tracking continues on the grey image", UserWarning, stacklevel=3)
+        if channels == 1:
+            gray = np.ascontiguousarray(img)
+            colour = None
+        else:
+            colour = np.ascontiguousarray(img)
+            gray = cv2.cvtColor(colour, cv2.COLOR_RGB2GRAY)
+        if self._undistort is not None:
+            gray = self._undistort(gray)
+            colour = None if colour is None else self._undistort(colour)
+        return gray, colour
+
+    def _check_depth(self, depth, shape) -> Optional[np.ndarray]:
+        if depth is None:
+            return None
+        if not isinstance(depth, np.ndarray):
+            raise TypeError(f"depth must be a numpy array (H x W, metres), got "
+                            f"{type(depth).__name__}")
+        if depth.shape != tuple(shape):
+            raise ValueError(f"depth must have the image's shape {tuple(shape)}, got "
+                             f"{depth.shape}")
+        d = depth.astype(np.float32, copy=False)
+        if self._undistort is not None:
+            d = self._undistort(d, nearest=True)
+        mc = self.config.mapping
+        valid = np.isfinite(d) & (d >= mc.min_depth) & (d <= mc.max_depth)
+        if not valid.any():
+            return None   # all NaN / zero: this frame has no usable depth
+        return np.where(valid, d, np.nan).astype(np.float32)
+
+    # --- public API ---------------------------------------------------------------------
+    def track(self, image: np.ndarray, timestamp: Optional[float] = None,
+              depth: Optional[np.ndarray] = None) -> TrackResult:
+        """Processes one frame; see :class:`TrackResult`.
+
+        Raises ``ValueError`` / ``TypeError`` for unusable input: a timestamp that does not
+        increase (the frame is then ignored, listed in ``finish().rejected``), or an image
+        of another size than the camera's or a malformed image or depth (the frame is then
+        recorded as not placed). The tracker's state is unchanged by a refused frame.
+        """
+        ts = self._check_timestamp(timestamp)
+        index = len(self._frames)
+        try:
+            gray, colour = self._check_image(image)
+            dmap = self._check_depth(depth, gray.shape)
+        except (ValueError, TypeError) as exc:
+            self._last_ts = ts
+            rec = _Frame(index, ts, status=LOST if self._state != INITIALISING else
+                         INITIALISING, reason=f"invalid input: {exc}")
+            self._frames.append(rec)
+            raise
+        self._last_ts = ts
+        rec = _Frame(index, ts)
+        self._frames.append(rec)
+        if float(gray.std()) < self.config.tracking.min_image_std:
+            return self._unplaced(rec, "featureless image (all black, all white or uniform)",
+                                  count=False)
+        if self._state == INITIALISING:
+            return self._initialise(rec, gray, colour, dmap)
+        return self._track(rec, gray, colour, dmap)
+
+    def skip_frame(self, timestamp: Optional[float] = None, reason: str = "skipped") -> None:
+        """Records a frame that could not even be read (e.g. a corrupt file): it is in the
+        trajectory of :meth:`finish` as not placed, with ``reason``."""
+        ts = self._check_timestamp(timestamp)
+        self._last_ts = ts
+        rec = _Frame(len(self._frames), ts, status=LOST if self._state != INITIALISING else
+                     INITIALISING, reason=reason)
+        self._frames.append(rec)
+
+    @property
+    def status(self) -> str:
+        return self._state
+
+    @property
+    def num_frames(self) -> int:
+        return len(self._frames)
+
+    def keyframe_poses(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(frame indices, T_wc poses (K, 7))`` of every keyframe so far."""
+        if self.graph is None or not self.graph.history:
+            return np.zeros(0, np.int64), np.zeros((0, 7))
+        frames = sorted(self.graph.history)
+        poses = np.array([to_pose7(invert(self.graph.history[f].T_cw)) for f in frames])
+        return np.asarray(frames, np.int64), poses
+
+    def point_cloud(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Sparse map: world points (M, 3) and colours (M, 3) uint8."""
+        if self.graph is None:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        return self.graph.point_cloud()
+
+    def save_ply(self, path) -> None:
+        xyz, rgb = self.point_cloud()
+        write_ply(path, xyz, rgb)
+
+    def finish(self) -> OdometryResult:
+        """The trajectory of every frame, keyframes, the point cloud and the reports.
+
+        Can be called at any time (it does not stop the tracker)."""
+        n = len(self._frames)
+        T_cw = np.zeros((n, 4, 4))
+        placed = np.zeros(n, bool)
+        hist = self.graph.history if self.graph is not None else {}
+        for i, f in enumerate(self._frames):
+            if f.kind == "keyframe" and f.index in hist:
+                T_cw[i] = hist[f.index].T_cw
+                placed[i] = True
+            elif f.kind == "relative" and f.ref in hist:
+                T_cw[i] = f.T_rel @ hist[f.ref].T_cw
+                placed[i] = True
+        placed &= np.all(np.isfinite(T_cw.reshape(n, -1)), axis=1)
+        T_wc = np.zeros_like(T_cw)
+        if placed.any():
+            T_wc[placed] = invert(T_cw[placed])
+        # Frames not placed: interpolate between placed neighbours (by time).
+        idx = np.nonzero(placed)[0]
+        ts = np.array([f.timestamp for f in self._frames])
+        for i in np.nonzero(~placed)[0]:
+            if len(idx) == 0:
+                T_wc[i] = np.eye(4)
+                continue
+            k = np.searchsorted(idx, i)
+            if k == 0:
+                T_wc[i] = T_wc[idx[0]]
+            elif k == len(idx):
+                T_wc[i] = T_wc[idx[-1]]
+            else:
+                a, b = idx[k - 1], idx[k]
+                s = (ts[i] - ts[a]) / max(ts[b] - ts[a], 1e-12)
+                T_wc[i] = interpolate_pose(T_wc[a], T_wc[b], float(s))
+        for i in range(n):
+            T_wc[i] = orthonormalise(T_wc[i])
+        not_placed = [FrameReport(f.index, f.timestamp, f.reason or f.status)
+                      for f, p in zip(self._frames, placed) if not p]
+        kf_idx, kf_poses = self.keyframe_poses()
+        kf_ts = np.array([hist[f].timestamp for f in kf_idx]) if len(kf_idx) else None
+        xyz, rgb = self.point_cloud()
+        traj = Trajectory(T_wc if n else np.eye(4)[None], ts if n else np.zeros(1),
+                          name="mambavo")
+        stats = dict(self._stats)
+        stats.update(frames=n, placed=int(placed.sum()), points=len(xyz),
+                     keyframes=len(kf_idx))
+        return OdometryResult(
+            trajectory=traj, placed=placed, statuses=[f.status for f in self._frames],
+            keyframe_indices=kf_idx,
+            keyframes=Trajectory.from_poses(kf_poses, kf_ts, "keyframes") if len(kf_idx)
+            else None,
+            points=xyz, colors=rgb, not_placed=not_placed, rejected=list(self._rejected),
+            stats=stats)
+
+    # --- helpers --------------------------------------------------------------------------
+    def _pose_now(self, rec: _Frame) -> np.ndarray:
+        """T_cw of a placed frame record."""
+        hist = self.graph.history
+        if rec.kind == "keyframe":
+            return hist[rec.index].T_cw
+        return rec.T_rel @ hist[rec.ref].T_cw
+
+    def _predict(self, index: int) -> np.ndarray:
+        """Constant-velocity T_cw prediction for frame ``index`` (identity: nothing yet)."""
+        if not self._last_placed:
+            return np.eye(4) if self._anchor is None else self._anchor
+        if len(self._last_placed) < 2:
+            return self._last_placed[-1][1]
+        (ia, Ta), (ib, Tb) = self._last_placed[-2], self._last_placed[-1]
+        gap = min(index - ib, 10)
+        s = 1.0 + gap / max(ib - ia, 1)
+        return invert(interpolate_pose(invert(Ta), invert(Tb), s))
+
+    def _result(self, rec: _Frame, T_cw: np.ndarray, is_kf: bool, status: str, inliers: int,
+                placed: bool, message: str = "") -> TrackResult:
+        pose = to_pose7(invert(T_cw))
+        if not np.all(np.isfinite(pose)):
+            pose = np.array([0, 0, 0, 0, 0, 0, 1.0])
+        rec.status = status
+        return TrackResult(rec.index, rec.timestamp, pose, bool(is_kf), status, int(inliers),
+                           bool(placed), message)
+
+    def _unplaced(self, rec: _Frame, reason: str, count: bool = True,
+                  inliers: int = 0) -> TrackResult:
+        rec.kind = "unplaced"
+        rec.reason = reason
+        status = INITIALISING if self._state == INITIALISING else LOST
+        T = self._predict(rec.index)
+        if status == LOST and count:
+            self._lost_count += 1
+            if self._lost_count >= self.config.tracking.max_lost_frames:
+                self._reinitialise(rec.index)
+        return self._result(rec, T, False, status, inliers, False, reason)
+
+    def _mark_placed(self, rec: _Frame, T_cw: np.ndarray) -> None:
+        self._last_placed.append((rec.index, T_cw.copy()))
+        if len(self._last_placed) > 12:
+            self._last_placed.pop(0)
+
+    def _colours_at(self, colour: Optional[np.ndarray], gray: np.ndarray,
+                    uv: np.ndarray) -> np.ndarray:
+        h, w = gray.shape
+        u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+        v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+        if colour is not None:
+            return colour[v, u].astype(np.uint8)
+        g = gray[v, u]
+        return np.stack([g, g, g], 1).astype(np.uint8)
+
+    @staticmethod
+    def _depth_at(depth: Optional[np.ndarray], uv: np.ndarray) -> Optional[np.ndarray]:
+        if depth is None:
+            return None
+        h, w = depth.shape
+        u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+        v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+        return depth[v, u].astype(np.float64)
+
+    def _hint(self, index: int) -> Optional[MotionHint]:
+        """Predicted image motion for the front end (constant velocity)."""
+        if self._matcher_T is None or len(self._last_placed) < 2:
+            return None
+        T_pred = self._predict(index)
+        R_rel = T_pred[:3, :3] @ self._matcher_T[:3, :3].T
+        fx, fy, cx, cy = self.K
+        Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        H = Km @ R_rel @ np.linalg.inv(Km)
+        g = self.graph
+        hp = np.nonzero(g.has_point)[0]
+        if len(hp) == 0:
+            return MotionHint(H)
+        uv, z = project_points(T_pred, g.world_points()[hp], self.K)
+        ok = (z > 0) & np.all(np.isfinite(uv), axis=1)
+        return MotionHint(H, g.track[hp[ok]], uv[ok])
+
+    def _reinitialise(self, index: int) -> None:
+        """Tracking is lost: start a new map from the last pose, keep the trajectory."""
+        self._stats["reinitialisations"] += 1
+        self._anchor = self._predict(index)
+        speed = None
+        if len(self._last_placed) >= 2:
+            c = np.array([invert(T)[:3, 3] for _, T in self._last_placed])
+            fr = np.array([i for i, _ in self._last_placed], dtype=np.float64)
+            steps = np.linalg.norm(np.diff(c, axis=0), axis=1) / np.maximum(np.diff(fr), 1)
+            speed = float(np.median(steps)) if len(steps) else None
+        self._anchor_speed = speed if speed and speed > 0 else None
+        self.graph.reset()
+        self.matcher.reset()
+        self._matcher_T = None
+        self._init_ref = None
+        self._state = INITIALISING
+        self._recovering = True
+        self._lost_count = 0
+        self._ba_failures = 0
+
+    # --- bootstrap ---------------------------------------------------------------------
+    def _start_reference(self, rec: _Frame, gray, colour, dmap,
+                         tracked: Optional[Observations] = None,
+                         carry: Sequence[_Frame] = ()) -> TrackResult:
+        """Makes ``rec`` the first keyframe candidate of a new map. ``tracked``: this
+        frame's observations when the matcher keeps its tracks (a restarted bootstrap);
+        ``carry``: earlier frames still waiting to be placed."""
+        if tracked is None:
+            self.matcher.reset()
+            tracked = self.matcher.track(gray)
+        self.matcher.accept()
+        obs = Observations.concat(tracked, self.matcher.make_keyframe())
+        if len(obs) < self.config.init.min_tracks:
+            self.matcher.reset()
+            for p in carry:
+                p.kind, p.obs = "unplaced", None
+                p.reason = p.reason or "not placed: no usable bootstrap"
+            return self._unplaced(rec, f"too few features to initialise ({len(obs)})",
+                                  count=False)
+        T0 = self._anchor if self._anchor is not None else np.eye(4)
+        if self._last_placed and self._anchor is None:
+            T0 = self._predict(rec.index)
+        cols = self._colours_at(colour, gray, obs.uv)
+        depths = self._depth_at(dmap, obs.uv)
+        if depths is not None and np.sum(np.isfinite(depths)) >= self.config.init.min_tracks:
+            # RGB-D / depth prior: the map starts here, at metric scale.
+            self.graph.add_keyframe(rec.index, rec.timestamp, T0, obs, cols, depths)
+            self.graph.points_from_depth(rec.index, self.config.mapping.min_depth,
+                                         self.config.mapping.max_depth)
+            rec.kind = "keyframe"
+            self._stats["keyframes"] += 1
+            self._state = TRACKING
+            status = RECOVERED if self._recovering else TRACKING
+            self._recovering = False
+            self._anchor = None
+            self._mark_placed(rec, T0)
+            self._matcher_T = T0
+            return self._result(rec, T0, True, status, len(obs), True, "initialised from depth")
+        rec.kind = "pending"
+        rec.obs = obs
+        pending = list(carry)
+        limit = 3 * self.config.init.max_frames
+        while len(pending) > limit:
+            old = pending.pop(0)
+            old.kind, old.obs = "unplaced", None
+            old.reason = "not placed during the bootstrap"
+        self._init_ref = dict(rec=rec, obs=obs, colours=cols, T0=T0, depths=depths,
+                              pending=pending)
+        return self._result(rec, T0, False, INITIALISING, 0, False, "reference frame")
+
+    def _initialise(self, rec: _Frame, gray, colour, dmap) -> TrackResult:
+        ic = self.config.init
+        if self._init_ref is None:
+            return self._start_reference(rec, gray, colour, dmap)
+        ref = self._init_ref
+        obs = self.matcher.track(gray)
+        ref_obs: Observations = ref["obs"]
+        j = _index_of(ref_obs.ids, obs.ids)
+        common = j >= 0
+        age = rec.index - ref["rec"].index
+        if common.sum() < ic.min_tracks or age > ic.max_frames:
+            # The reference is not usable any more: restart from this frame, keeping the
+            # tracks, so that the frames seen so far can still be placed afterwards.
+            old = ref["rec"]
+            old.kind, old.obs = "pending", ref_obs
+            self._init_ref = None
+            return self._start_reference(rec, gray, colour, dmap, tracked=obs,
+                                         carry=ref["pending"] + [old])
+        tv = solve_two_view(ref_obs.uv[j[common]], obs.uv[common], self.K,
+                            threshold_px=ic.threshold_px, min_parallax_deg=ic.min_parallax_deg,
+                            min_triangulated=ic.min_triangulated,
+                            max_reprojection_px=2 * ic.threshold_px,
+                            seed=self.config.seed)
+        if not tv.ok:
+            keep = np.ones(len(obs), bool)
+            if tv.status == "success" and tv.inliers.any():
+                keep[np.nonzero(common)[0][~tv.inliers]] = False
+            self.matcher.accept(keep)
+            rec.kind = "pending"
+            rec.obs = obs.subset(keep)
+            ref["pending"].append(rec)
+            return self._result(rec, self._predict(rec.index), False, INITIALISING, 0, False,
+                                f"waiting for parallax ({tv.parallax_deg:.2f} deg)")
+        return self._bootstrap(rec, gray, colour, dmap, obs, j, common, tv)
+
+    def _bootstrap(self, rec, gray, colour, dmap, obs, j, common, tv) -> TrackResult:
+        ref = self._init_ref
+        ref_rec: _Frame = ref["rec"]
+        ref_obs: Observations = ref["obs"]
+        T0 = ref["T0"]
+        scale = 1.0
+        if self._anchor_speed is not None:
+            scale = self._anchor_speed * max(1, rec.index - ref_rec.index)
+        T21 = tv.T_21.copy()
+        T21[:3, 3] *= scale
+        T1 = T21 @ T0
+        # Keep the two-view inliers only.
+        ci = np.nonzero(common)[0]
+        keep = np.ones(len(obs), bool)
+        keep[ci[~tv.inliers]] = False
+        self.matcher.accept(keep)
+        obs_k = obs.subset(keep)
+        new = self.matcher.make_keyframe()
+        obs1 = Observations.concat(obs_k, new)
+        g = self.graph
+        tc = self.config.tracking
+        # Points of the two-view solution (world frame), hosted in the reference frame.
+        tri = tv.triangulated & tv.inliers & np.isfinite(tv.points1[:, 2]) & \
+            (tv.points1[:, 2] > 0)
+        ref_idx = j[ci[tri]]
+        X_ref = tv.points1[tri] * scale                       # reference camera frame
+        T0_wc = invert(T0)
+        X_w = X_ref @ T0_wc[:3, :3].T + T0_wc[:3, 3]
+        # Frames between the two views become keyframes too (a multi-view bootstrap is
+        # much better conditioned than the two views alone), placed by PnP on X_w.
+        inter = self._bootstrap_keyframes(ref, ref_rec, rec, ref_obs.ids[ref_idx], X_w)
+        g.add_keyframe(ref_rec.index, ref_rec.timestamp, T0, ref_obs, ref["colours"],
+                       ref["depths"])
+        g.add_points(ref_rec.index, ref_idx, 1.0 / X_ref[:, 2])
+        for p, T_p in inter:
+            g.add_keyframe(p.index, p.timestamp, T_p, p.obs)
+        g.add_keyframe(rec.index, rec.timestamp, T1, obs1,
+                       self._colours_at(colour, gray, obs1.uv), self._depth_at(dmap, obs1.uv))
+        mc = self.config.mapping
+        for p, _ in inter:
+            g.triangulate(p.index, min_parallax_deg=mc.min_parallax_deg,
+                          max_reprojection_px=mc.max_reprojection_px, immature=False)
+        g.triangulate(rec.index, min_parallax_deg=mc.min_parallax_deg,
+                      max_reprojection_px=mc.max_reprojection_px, immature=False)
+        rep = g.bundle_adjust(iterations=max(15, self.config.ba.iterations),
+                              huber_px=self.config.ba.huber_px, n_fixed=1,
+                              outlier_px=self.config.ba.outlier_px, fixed_scale=False,
+                              min_parallax_deg=mc.min_parallax_deg)
+        self._stats["ba_runs"] += 1
+        if not rep.ok or g.num_points < self.config.init.min_triangulated // 2:
+            # Bootstrap failed: restart the initialisation from this frame.
+            g.reset()
+            self._pending_to_unplaced(ref, "not placed: the bootstrap failed")
+            ref_rec.kind, ref_rec.reason = "unplaced", "not placed: the bootstrap failed"
+            self._init_ref = None
+            return self._start_reference(rec, gray, colour, dmap)
+        # BA (one pose fixed) may change the scale: restore the chosen baseline.
+        c0 = invert(g.keyframes[ref_rec.index].T_cw)[:3, 3]
+        c1 = invert(g.keyframes[rec.index].T_cw)[:3, 3]
+        base = float(np.linalg.norm(c1 - c0))
+        if base > 1e-12:
+            g.rescale(scale / base)
+        ref_rec.kind, ref_rec.obs = "keyframe", None
+        rec.kind = "keyframe"
+        for p, _ in inter:
+            p.kind, p.obs = "keyframe", None
+        self._stats["keyframes"] += 2 + len(inter)
+        self._state = TRACKING
+        status = RECOVERED if self._recovering else TRACKING
+        self._recovering = False
+        self._anchor = None
+        self._anchor_speed = None
+        self._mark_placed(ref_rec, g.keyframes[ref_rec.index].T_cw)
+        # The other frames seen so far: PnP on the new map, relative to the keyframe
+        # before them.
+        kfs = np.array(sorted(g.keyframes))
+        for p in ref["pending"]:
+            if p.kind != "pending":
+                continue
+            k = kfs[max(0, np.searchsorted(kfs, p.index) - 1)]
+            self._place_pending(p, int(k))
+        self._init_ref = None
+        T1 = g.keyframes[rec.index].T_cw
+        self._mark_placed(rec, T1)
+        self._matcher_T = T1
+        return self._result(rec, T1, True, status, int(tv.inliers.sum()), True,
+                            "initialised (two-view)")
+
+    def _bootstrap_keyframes(self, ref, ref_rec: _Frame, rec: _Frame, ids: np.ndarray,
+                             X_w: np.ndarray) -> List[Tuple[_Frame, np.ndarray]]:
+        """Pending frames between the bootstrap pair to keep as keyframes, at most one in
+        ``max_skipped + 1`` frames and ``window - 2`` in all, each with its PnP pose."""
+        kc, tc = self.config.keyframe, self.config.tracking
+        pend = sorted((p for p in ref["pending"] if p.obs is not None and
+                       ref_rec.index < p.index < rec.index), key=lambda p: p.index)
+        step = kc.max_skipped + 1
+        chosen, last = [], ref_rec.index
+        for p in pend:
+            if p.index - last >= step and rec.index - p.index >= 2:
+                chosen.append(p)
+                last = p.index
+        if len(chosen) > kc.window - 2:
+            pick = np.linspace(0, len(chosen) - 1, kc.window - 2).round().astype(int)
+            chosen = [chosen[i] for i in sorted(set(pick.tolist()))]
+        out = []
+        for p in chosen:
+            k = _index_of(ids, p.obs.ids)
+            m = k >= 0
+            if m.sum() < tc.min_inliers:
+                continue
+            pnp = solve_pnp(X_w[k[m]], p.obs.uv[m], self.K, tc.pnp_threshold_px,
+                            min_inliers=tc.min_inliers, seed=self.config.seed)
+            if pnp.ok and pnp.num_inliers >= tc.min_inliers:
+                out.append((p, orthonormalise(pnp.T_cw)))
+        return out
+
+    def _place_pending(self, p: _Frame, ref_frame: int) -> None:
+        if p.obs is None:
+            p.kind = "unplaced"
+            return
+        slots = self.graph.lookup(p.obs.ids)
+        X = self.graph.world_points(slots)
+        has = np.all(np.isfinite(X), axis=1)
+        tc = self.config.tracking
+        pnp = solve_pnp(X[has], p.obs.uv[has], self.K, tc.pnp_threshold_px,
+                        min_inliers=tc.min_inliers, seed=self.config.seed)
+        p.obs = None
+        if pnp.ok and pnp.num_inliers >= tc.min_inliers:
+            p.kind = "relative"
+            p.ref = ref_frame
+            p.T_rel = pnp.T_cw @ invert(self.graph.keyframes[ref_frame].T_cw)
+        else:
+            p.kind = "unplaced"
+            p.reason = "not placed: too few map points in view after the bootstrap"
+
+    def _recover_two_view(self, rec: _Frame, obs: Observations, X: np.ndarray,
+                          has: np.ndarray):
+        """When PnP cannot place a frame (too few map points among its tracks) but the
+        tracks to the reference keyframe are good: the relative pose from the two-view
+        solver, its scale from the map points both views see (or the recent motion).
+        Returns (T_cw, keep mask, inliers) or None."""
+        g, tc, ic = self.graph, self.config.tracking, self.config.init
+        ref = g.reference
+        jr = ref.lookup(obs.ids)
+        common = jr >= 0
+        if common.sum() < ic.min_tracks // 2 or len(self._last_placed) < 2:
+            return None
+        ci = np.nonzero(common)[0]
+        tv = solve_two_view(ref.uv[jr[ci]], obs.uv[ci], self.K,
+                            threshold_px=ic.threshold_px, min_parallax_deg=0.5,
+                            min_triangulated=8, max_reprojection_px=2 * ic.threshold_px,
+                            seed=self.config.seed)
+        if tv.status != "success" or tv.inliers.sum() < ic.min_tracks // 2:
+            return None
+        T_pred = self._predict(rec.index)
+        T_rel_pred = T_pred @ invert(ref.T_cw)
+        # The rotation must agree with the constant-velocity prediction, roughly.
+        if _rotation_deg(tv.T_21[:3, :3] @ T_rel_pred[:3, :3].T) > 20.0:
+            return None
+        scale = None
+        m = has[ci] & tv.triangulated & tv.inliers
+        if m.sum() >= 5 and tv.parallax_deg >= 0.5:
+            Xr = X[ci[m]] @ ref.T_cw[:3, :3].T + ref.T_cw[:3, 3]
+            r = Xr[:, 2] / tv.points1[m, 2]
+            r = r[np.isfinite(r) & (r > 0)]
+            if len(r) >= 5:
+                scale = float(np.median(r))
+        if scale is None:
+            scale = float(np.linalg.norm(T_rel_pred[:3, 3]))
+        if not (np.isfinite(scale) and scale > 0):
+            return None
+        T21 = tv.T_21.copy()
+        T21[:3, 3] *= scale
+        T = orthonormalise(T21 @ ref.T_cw)
+        keep = np.ones(len(obs), bool)
+        keep[ci[~tv.inliers]] = False
+        # Map points this frame sees must not contradict the pose.
+        if has.any():
+            uv_p, z_p = project_points(T, X[has], self.K)
+            err = np.linalg.norm(uv_p - obs.uv[has], axis=1)
+            good = (z_p > 0) & (err < 2 * tc.pnp_threshold_px)
+            if has.sum() >= 10 and good.mean() < 0.3:
+                return None
+            keep[np.nonzero(has)[0][~good]] = False
+        return T, keep, int(tv.inliers.sum())
+
+    def _pending_to_unplaced(self, ref, reason: str) -> None:
+        for p in ref["pending"]:
+            p.kind, p.obs, p.reason = "unplaced", None, reason
+        ref["pending"] = []
+
+    # --- tracking -----------------------------------------------------------------------
+    def _track(self, rec: _Frame, gray, colour, dmap) -> TrackResult:
+        g = self.graph
+        tc = self.config.tracking
+        obs = self.matcher.track(gray, self._hint(rec.index))
+        slots = g.lookup(obs.ids)
+        X = g.world_points(slots)
+        has = np.all(np.isfinite(X), axis=1)
+        # When the front end itself still tracks well, its state moves on to this frame
+        # even if the frame cannot be placed: the next frame then has one frame of motion
+        # to track, not two. (A frame that broke the tracks, e.g. blurred, is not kept.)
+        keep_tracks = len(obs) >= 2 * tc.min_inliers
+        T, keep, n_inl, why = None, None, 0, ""
+        if has.sum() >= tc.min_inliers:
+            # PnP on the points whose depth is observed (mature) when there are enough of
+            # them; immature ones (if enabled) only help through turns on the spot.
+            mature = has & g.mature[np.maximum(slots, 0)]
+            use = mature if mature.sum() >= max(2 * tc.min_inliers, 40) else has
+            pnp = solve_pnp(X[use], obs.uv[use], self.K, tc.pnp_threshold_px,
+                            min_inliers=tc.min_inliers, seed=self.config.seed)
+            n_inl = pnp.num_inliers
+            if pnp.ok and pnp.num_inliers >= tc.min_inliers:
+                T = orthonormalise(pnp.T_cw)
+                keep = np.ones(len(obs), bool)
+                keep[np.nonzero(use)[0][~pnp.inliers]] = False
+                rest = has & ~use
+                if rest.any():
+                    uv_p, z_p = project_points(T, X[rest], self.K)
+                    err = np.linalg.norm(uv_p - obs.uv[rest], axis=1)
+                    bad = ~((z_p > 0) & (err < 2 * tc.pnp_threshold_px))
+                    keep[np.nonzero(rest)[0][bad]] = False
+            else:
+                why = f"lost: PnP {pnp.status} ({pnp.num_inliers} inliers)"
+        else:
+            why = f"lost: {int(has.sum())} map points matched"
+        forced = False
+        if T is None and tc.two_view_recovery:
+            out = self._recover_two_view(rec, obs, X, has)
+            if out is not None:
+                T, keep, n_inl = out
+                forced = True
+                self._stats["two_view_recoveries"] = self._stats.get("two_view_recoveries",
+                                                                     0) + 1
+        if T is None:
+            if keep_tracks:
+                self.matcher.accept()
+                self._matcher_T = self._predict(rec.index)
+            return self._unplaced(rec, why, inliers=n_inl)
+        ref = g.reference
+        jr = ref.lookup(obs.ids)
+        common = jr >= 0
+        # Tracks without a point: epipolar check against the reference keyframe.
+        chk = common & ~has
+        if chk.any():
+            T_21 = T @ invert(ref.T_cw)
+            d = sampson_distance(ref.uv[jr[chk]], obs.uv[chk], T_21, self.K)
+            keep[np.nonzero(chk)[0][~(d < tc.epipolar_threshold_px)]] = False
+        ok_common = common & keep
+        if ok_common.any():
+            parallax = float(np.median(np.linalg.norm(obs.uv[ok_common] -
+                                                      ref.uv[jr[ok_common]], axis=1)))
+        else:
+            parallax = float("nan")
+        ratio = float(ok_common.sum()) / max(1, len(ref.ids))
+        is_kf, _reason = g.window.decide(parallax, ratio)
+        is_kf = is_kf or forced
+        self.matcher.accept(keep)
+        self._matcher_T = T
+        obs_k = obs.subset(keep)
+        status = RECOVERED if self._recovering else TRACKING
+        if is_kf:
+            new = self.matcher.make_keyframe()
+            allobs = Observations.concat(obs_k, new)
+            g.add_keyframe(rec.index, rec.timestamp, T, allobs,
+                           self._colours_at(colour, gray, allobs.uv),
+                           self._depth_at(dmap, allobs.uv))
+            mc = self.config.mapping
+            g.points_from_depth(rec.index, mc.min_depth, mc.max_depth)
+            g.triangulate(rec.index, min_parallax_deg=mc.min_parallax_deg,
+                          max_reprojection_px=mc.max_reprojection_px,
+                          immature=mc.immature_points)
+            bc = self.config.ba
+            rep = g.bundle_adjust(iterations=bc.iterations, huber_px=bc.huber_px,
+                                  n_fixed=bc.n_fixed, outlier_px=bc.outlier_px,
+                                  min_parallax_deg=mc.min_parallax_deg,
+                                  immature_weight=mc.immature_weight)
+            self._stats["ba_runs"] += 1
+            self._stats["keyframes"] += 1
+            rec.kind = "keyframe"
+            if not rep.ok and rep.status != "no_edges":
+                self._stats["ba_failures"] += 1
+                self._ba_failures += 1
+                if self._ba_failures >= 2:
+                    self._lost_count = self.config.tracking.max_lost_frames
+                    self._mark_placed(rec, g.keyframes[rec.index].T_cw)
+                    self._reinitialise(rec.index + 1)
+                    return self._result(rec, T, True, LOST, n_inl, True,
+                                        f"bundle adjustment failed: {rep.message}")
+            else:
+                self._ba_failures = 0
+            T = g.keyframes[rec.index].T_cw
+        else:
+            g.push_frame(rec.index)
+            rec.kind = "relative"
+            rec.ref = ref.frame
+            rec.T_rel = T @ invert(ref.T_cw)
+        self._recovering = False
+        self._lost_count = 0
+        self._state = TRACKING
+        self._mark_placed(rec, T)
+        return self._result(rec, T, is_kf, status, n_inl, True,
+                            "two-view recovery" if forced else "")
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _index_of(ids_ref: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Index in ``ids_ref`` of each of ``ids`` (-1: absent)."""
+    out = np.full(len(ids), -1, np.int64)
+    if len(ids_ref) == 0 or len(ids) == 0:
+        return out
+    order = np.argsort(ids_ref, kind="stable")
+    s = ids_ref[order]
+    pos = np.clip(np.searchsorted(s, ids), 0, len(s) - 1)
+    hit = s[pos] == ids
+    out[hit] = order[pos[hit]]
+    return out
