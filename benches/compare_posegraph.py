@@ -90,10 +90,10 @@ def timed(fn, repeats):
     return best, out
 
 
-def run_ours(g, initialization, repeats):
+def run_ours(g, initialization, repeats, **kwargs):
     def go():
         return optimize_pose_graph(
-            g.poses, g.edges_ij, g.measurements, g.information, fixed=(0,), initialization=initialization
+            g.poses, g.edges_ij, g.measurements, g.information, fixed=(0,), initialization=initialization, **kwargs
         )
 
     t, res = timed(go, repeats)
@@ -180,6 +180,7 @@ def main(argv=None):
         results = {}
         results["mambavo (given start)"] = run_ours(g, "given", args.repeats)
         results["mambavo (chordal start)"] = run_ours(g, "chordal", args.repeats)
+        results["mambavo (given start, 1e-5 stop)"] = run_ours(g, "given", args.repeats, function_tolerance=1e-5)
         results["GTSAM LM"] = run_gtsam(path, g, 1 if slow else args.repeats, chordal=False)
         try:
             results["GTSAM InitializePose3 + LM"] = run_gtsam(path, g, 1 if slow else args.repeats, chordal=True)
@@ -204,35 +205,58 @@ def main(argv=None):
         "**Objective** (all columns *cost*): F = ½ Σ eᵀΩe with e = log(Z⁻¹ T_i⁻¹ T_j) ∈ se(3) and the "
         "file's information, recomputed here from each solver's optimised poses (GTSAM's own objective). "
         "*g2o χ²* is g2o's objective, Σ eᵀΩe with e = [t, q_xyz], for reference. "
-        "*Δcost* is (cost − best peer cost) / best peer cost, the best peer being the lowest-cost GTSAM / g2o row; "
-        "*time ratio* is our time / GTSAM LM's time (same row set, same run).",
+        "*Δcost* is (cost − best peer cost) / best peer cost, the best peer being the lowest-cost GTSAM / g2o row.",
         "",
         "Each solver counts iterations its own way: ours = linear solves, GTSAM = outer LM iterations, "
-        "g2o = LM iterations.",
+        f"g2o = LM iterations (capped at {args.g2o_iterations}). Defaults everywhere: ours stops on a relative "
+        "decrease below 1e-10, GTSAM below 1e-5; the row *mambavo (given start, 1e-5 stop)* uses GTSAM's rule.",
         "",
     ]
+    summary = [
+        "## Summary (ratios from this run)",
+        "",
+        "Given start = the file's initial estimate; chordal = our `initialization=\"chordal\"`, "
+        "compared with GTSAM's `InitializePose3` (the same idea). Δ = (ours − best peer) / best peer on F.",
+        "",
+        "| dataset | best peer on F | ours chordal: Δ | ours given: Δ vs best given-start peer | "
+        "time ours given / GTSAM LM | time ours chordal / GTSAM LM | time ours chordal / GTSAM InitializePose3 + LM |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    details = []
     for name, g, results in rows:
         peers = {k: v for k, v in results.items() if not k.startswith("mambavo")}
-        best_peer = min(peers.values(), key=lambda r: r["cost"])
-        best_name = [k for k, v in peers.items() if v is best_peer][0]
+        best_name = min(peers, key=lambda k: peers[k]["cost"])
+        best_peer = peers[best_name]
+        given_peers = {k: v for k, v in peers.items() if "InitializePose3" not in k}
+        best_given = min(given_peers, key=lambda k: given_peers[k]["cost"])
+        ours_g, ours_c = results["mambavo (given start)"], results["mambavo (chordal start)"]
         t_gtsam = results["GTSAM LM"]["time"]
-        lines += [
+        t_init = results.get("GTSAM InitializePose3 + LM", {}).get("time")
+        rel = lambda a, b: (a - b) / b  # noqa: E731
+        summary.append(
+            f"| {name} | {best_name} ({best_peer['cost']:.10g}) | {rel(ours_c['cost'], best_peer['cost']):+.2e} | "
+            f"{rel(ours_g['cost'], given_peers[best_given]['cost']):+.2e} ({best_given}) | "
+            f"{ours_g['time'] / t_gtsam:.3f} | {ours_c['time'] / t_gtsam:.3f} | "
+            + (f"{ours_c['time'] / t_init:.3f} |" if t_init else "— |")
+        )
+        details += [
             f"## {name} ({len(g.ids)} vertices, {len(g.edges_ij)} edges)",
             "",
             "| solver | time (s) | time / GTSAM LM | iterations | cost F | Δcost vs best peer | g2o χ² |",
             "|---|---:|---:|---:|---:|---:|---:|",
         ]
         for solver, r in results.items():
-            d = (r["cost"] - best_peer["cost"]) / best_peer["cost"]
-            lines.append(
+            d = rel(r["cost"], best_peer["cost"])
+            details.append(
                 f"| {solver} | {r['time']:.3f} | {r['time'] / t_gtsam:.3f} | {r['iterations']} | "
                 f"{r['cost']:.10g} | {d:+.3e} | {r['g2o_chi2']:.6g} |"
             )
-        lines += ["", f"Best peer on F: {best_name}."]
+        details += ["", f"Best peer on F: {best_name}."]
         for (ds, solver), why in failed.items():
             if ds == name:
-                lines.append(f"{solver} failed: {why}")
-        lines.append("")
+                details.append(f"{solver} failed: {why}")
+        details.append("")
+    lines += summary + [""] + details
     text = "\n".join(lines) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)

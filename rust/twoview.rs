@@ -6,8 +6,9 @@
 //! 1. **Essential matrix**: five-point LO-RANSAC (MSAC on the Sampson error in pixels,
 //!    threshold τ = `threshold_px`), each hypothesis turned into the motion that puts its
 //!    five sample points in front of both cameras; Levenberg–Marquardt on `(R, t)` with
-//!    |t| = 1 as local optimisation (truncated loss) and final refinement on the inliers
-//!    (Cauchy loss of scale τ/2, which discounts outliers that fall inside τ by chance).
+//!    |t| = 1 as local optimisation (truncated loss, on every hypothesis within 10 % of the
+//!    best MSAC cost) and final refinement on the inliers (Cauchy loss of scale τ/2, which
+//!    discounts outliers that fall inside τ by chance).
 //! 2. **Homography**: four-point LO-RANSAC (symmetric transfer error, threshold
 //!    τ_H = τ √(5.99/3.84)), normalised DLT on the inliers; it draws at most as many
 //!    samples as step 1 did (at least 200).

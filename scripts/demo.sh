@@ -7,4 +7,4 @@ PYTHON="${PYTHON:-python3}"
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet .
 # Until the tracker lands this is the installation self-check; then `mambavo demo`.
-.venv/bin/mambavo selfcheck
+.venv/bin/mambavo demo

@@ -159,7 +159,7 @@ def optimize_pose_graph(
     robust_threshold: float = 1.0,
     max_iterations: int = 100,
     initial_lambda: float = 1e-8,
-    function_tolerance: float = 1e-12,
+    function_tolerance: float = 1e-10,
     gradient_tolerance: float = 0.0,
     step_tolerance: float = 1e-12,
     linear_solver: str = "auto",
@@ -197,3 +197,39 @@ def write_g2o(
     information: F64,
     fixed: npt.NDArray[np.int64],
 ) -> None: ...
+
+class KeyframeWindow:
+    """Keyframe policy and sliding window of keyframe ids (rust/keyframe.rs): a frame is a
+    keyframe when its parallax to the last keyframe exceeds ``parallax_px``, when none of
+    the last ``max_skipped`` frames is one, or (optional) when the tracked fraction falls
+    below ``min_tracked_ratio``. The window keeps the newest ``capacity`` keyframes."""
+
+    def __init__(
+        self,
+        capacity: int = 10,
+        parallax_px: float = 30.0,
+        max_skipped: int = 3,
+        min_tracked_ratio: float = 0.0,
+    ) -> None: ...
+    def decide(self, parallax_px: float, tracked_ratio: float = 1.0) -> tuple[bool, str]: ...
+    def push(self, frame: int, is_keyframe: bool) -> int | None: ...
+    def step(
+        self, frame: int, parallax_px: float, tracked_ratio: float = 1.0
+    ) -> tuple[bool, str, int | None]: ...
+    def remove(self, frame: int) -> bool: ...
+    def reset(self) -> None: ...
+    def slot(self, frame: int) -> int | None: ...
+    @property
+    def keyframes(self) -> list[int]: ...
+    @property
+    def history(self) -> list[int]: ...
+    @property
+    def reference(self) -> int | None: ...
+    @property
+    def skipped(self) -> int: ...
+    @property
+    def capacity(self) -> int: ...
+    def __len__(self) -> int: ...
+
+def median_parallax(pixels_a: F64, pixels_b: F64) -> float:
+    """Median of ‖b_i − a_i‖ over (N, 2) pixel arrays."""

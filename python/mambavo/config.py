@@ -68,7 +68,7 @@ class FrontendConfig:
     #: Minimum distance between features in pixels.
     min_distance: int = 8
     #: Shi-Tomasi quality level (relative to the strongest corner).
-    quality: float = 0.001
+    quality: float = 0.005
     #: Lucas-Kanade window (pixels, odd) and pyramid levels above the image.
     win_size: int = 21
     pyramid_levels: int = 4
@@ -153,6 +153,8 @@ class KeyframeConfig:
     #: Optional extra rule: keyframe when fewer than this fraction of the last keyframe's
     #: features are tracked (0 disables it; the paper has only the two rules above).
     min_tracked_ratio: float = 0.0
+    #: Measure the parallax after removing the rotation (a turn on the spot has none).
+    rotation_compensated: bool = False
     #: Keyframes in the sliding window (W).
     window: int = 10
 
@@ -200,6 +202,8 @@ class BAConfig:
     n_fixed: int = 2
     #: Edges with a residual above this after BA are removed (pixels).
     outlier_px: float = 3.0
+    #: Run a short BA on each new keyframe before triangulating its new points.
+    refine_before_triangulation: bool = True
 
     def validate(self) -> None:
         _integers(self, "iterations", "n_fixed")
@@ -317,17 +321,18 @@ def _default() -> Config:
 
 
 def _fast() -> Config:
+    """Fewer features, smaller windows, fewer BA iterations."""
     return Config(
-        frontend=FrontendConfig(max_features=300, min_distance=18, win_size=15,
+        frontend=FrontendConfig(max_features=500, min_distance=12, win_size=15,
                                 pyramid_levels=3, subpixel=False),
-        ba=BAConfig(iterations=4),
+        ba=BAConfig(iterations=4, refine_before_triangulation=False),
     )
 
 
 def _accurate() -> Config:
+    """More features, tighter thresholds, more BA iterations."""
     return Config(
-        frontend=FrontendConfig(max_features=900, min_distance=10, win_size=21,
-                                pyramid_levels=4, fb_threshold=0.7),
+        frontend=FrontendConfig(max_features=1500, min_distance=6, fb_threshold=0.7),
         tracking=TrackingConfig(pnp_threshold_px=2.5),
         ba=BAConfig(iterations=10, huber_px=1.2),
     )

@@ -22,15 +22,14 @@ and scale), and writes the result back, pruning outlier edges and bad points.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
 from . import _core
 from .frontends.base import Observations
-from .vo_geometry import invert, orthonormalise, project, to_pose7, from_pose7, \
-    triangulate_linear
+from .vo_geometry import from_pose7, invert, orthonormalise, project, to_pose7
 
 __all__ = ["Keyframe", "KeyframeRecord", "PointFrameGraph", "BAReport", "write_ply",
            "read_ply"]

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -28,13 +28,15 @@ from .config import Config
 from .data.camera import Camera
 from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
-from .frontends.base import MotionHint, empty_observations
+from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
-from .vo_geometry import (interpolate_pose, invert, orthonormalise, sampson_distance,
-                          solve_pnp, solve_two_view, solver_backend, to_pose7)
+from .vo_geometry import (TwoViewOutcome, interpolate_pose, invert, orthonormalise,
+                          sampson_distance, solve_pnp, solve_two_view, solver_backend,
+                          to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
 
-__all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
+__all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES",
+           "check_supported"]
 
 INITIALISING, TRACKING, LOST, RECOVERED = "initialising", "tracking", "lost", "recovered"
 #: The tracking status of a frame.
@@ -129,6 +131,19 @@ class _Frame:
     T_guess: Optional[np.ndarray] = None
 
 
+def check_supported(config: Config) -> None:
+    """Raises NotImplementedError for the parts of the configuration that need components
+    not built yet (the networks, loop closure)."""
+    if config.refine == "gmm":
+        raise NotImplementedError(_GMM_UNAVAILABLE)
+    if config.loop_closure:
+        raise NotImplementedError(_LOOP_UNAVAILABLE)
+    if config.frontend.name == "learned":
+        from .frontends.learned import LEARNED_UNAVAILABLE
+
+        raise NotImplementedError(LEARNED_UNAVAILABLE)
+
+
 def _as_camera(camera, shape) -> Camera:
     if isinstance(camera, Camera):
         return camera
@@ -168,10 +183,7 @@ class Odometry:
         if not isinstance(config, Config):
             raise TypeError(f"config must be a mambavo.config.Config, got "
                             f"{type(config).__name__}")
-        if config.refine == "gmm":
-            raise NotImplementedError(_GMM_UNAVAILABLE)
-        if config.loop_closure:
-            raise NotImplementedError(_LOOP_UNAVAILABLE)
+        check_supported(config)
         self.config = config
         self.matcher = make_matcher(config.frontend)
         self.graph: Optional[PointFrameGraph] = None
@@ -321,7 +333,13 @@ class Odometry:
         of another size than the camera's or a malformed image or depth (the frame is then
         recorded as not placed). The tracker's state is unchanged by a refused frame.
         """
-        ts = self._check_timestamp(timestamp)
+        try:
+            ts = self._check_timestamp(timestamp)
+        except (ValueError, TypeError) as exc:
+            bad = timestamp if isinstance(timestamp, (int, float, np.integer, np.floating)) \
+                else float("nan")
+            self._rejected.append(FrameReport(-1, float(bad), f"rejected: {exc}"))
+            raise
         index = len(self._frames)
         try:
             gray, colour = self._check_image(image)
@@ -606,6 +624,9 @@ class Odometry:
                             min_triangulated=ic.min_triangulated,
                             max_reprojection_px=2 * ic.threshold_px,
                             seed=self.config.seed)
+        if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
+            # The planar two-fold ambiguity (a wall in view): a third view decides.
+            tv = self._disambiguate(ref, obs, j, common, tv)
         if not tv.ok:
             keep = np.ones(len(obs), bool)
             if tv.status == "success" and tv.inliers.any():
@@ -617,6 +638,57 @@ class Odometry:
             return self._result(rec, self._predict(rec.index), False, INITIALISING, 0, False,
                                 f"waiting for parallax ({tv.parallax_deg:.2f} deg)")
         return self._bootstrap(rec, gray, colour, dmap, obs, j, common, tv)
+
+    def _disambiguate(self, ref, obs: Observations, j: np.ndarray, common: np.ndarray,
+                      tv: TwoViewOutcome) -> TwoViewOutcome:
+        """Chooses between the motions that explain the bootstrap pair equally well (the
+        planar ambiguity) by how well each one's structure places the pending frames in
+        between (PnP reprojection error): the wrong plane does not fit a third view. Returns
+        an initialising outcome, or ``tv`` unchanged when no motion clearly wins."""
+        from .vo_geometry import two_view_candidates
+
+        ic, tc = self.config.init, self.config.tracking
+        ref_obs: Observations = ref["obs"]
+        ci = np.nonzero(common)[0]
+        uv1, uv2 = ref_obs.uv[j[ci]], obs.uv[ci]
+        cands = two_view_candidates(uv1, uv2, self.K, ic.threshold_px, 2 * ic.threshold_px)
+        pend = [p for p in ref["pending"] if p.obs is not None and p.index > ref["rec"].index]
+        if len(cands) < 2 or len(pend) < 2:
+            return tv
+        probes = [pend[len(pend) // 3], pend[(2 * len(pend)) // 3]]
+        ids = ref_obs.ids[j[ci]]
+        scores = []
+        for T, X, valid in cands:
+            errs = []
+            for p in probes:
+                k = _index_of(ids, p.obs.ids)
+                m = k >= 0
+                m[m] &= valid[k[m]]
+                if m.sum() < tc.min_inliers:
+                    errs.append(np.inf)
+                    continue
+                pnp = solve_pnp(X[k[m]], p.obs.uv[m], self.K, tc.pnp_threshold_px,
+                                min_inliers=tc.min_inliers, seed=self.config.seed)
+                if not pnp.ok:
+                    errs.append(np.inf)
+                    continue
+                uv_p, _ = project_points(pnp.T_cw, X[k[m]], self.K)
+                e = np.linalg.norm(uv_p - p.obs.uv[m], axis=1)
+                errs.append(float(np.mean(np.minimum(e, 2 * tc.pnp_threshold_px) ** 2)))
+            scores.append(float(np.mean(errs)))
+        order = np.argsort(scores)
+        best, second = scores[order[0]], scores[order[1]]
+        if not np.isfinite(best) or not second > 2.0 * best + 1e-3:
+            return tv
+        T, X, valid = cands[order[0]]
+        par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
+        tri = valid & (par >= 0.5 * ic.min_parallax_deg)
+        if tri.sum() < ic.min_triangulated:
+            return tv
+        self._stats["planar_disambiguations"] = self._stats.get("planar_disambiguations",
+                                                                0) + 1
+        return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri,
+                              float(np.median(par[valid])), "success", False)
 
     def _bootstrap(self, rec, gray, colour, dmap, obs, j, common, tv) -> TrackResult:
         ref = self._init_ref
@@ -638,7 +710,6 @@ class Odometry:
         new = self.matcher.make_keyframe()
         obs1 = Observations.concat(obs_k, new)
         g = self.graph
-        tc = self.config.tracking
         # Points of the two-view solution (world frame), hosted in the reference frame.
         tri = tv.triangulated & tv.inliers & np.isfinite(tv.points1[:, 2]) & \
             (tv.points1[:, 2] > 0)
@@ -777,18 +848,27 @@ class Odometry:
         # The rotation must agree with the constant-velocity prediction, roughly.
         if _rotation_deg(tv.T_21[:3, :3] @ T_rel_pred[:3, :3].T) > 20.0:
             return None
-        scale = None
-        m = has[ci] & tv.triangulated & tv.inliers
-        if m.sum() >= 5 and tv.parallax_deg >= 0.5:
-            Xr = X[ci[m]] @ ref.T_cw[:3, :3].T + ref.T_cw[:3, 3]
-            r = Xr[:, 2] / tv.points1[m, 2]
-            r = r[np.isfinite(r) & (r > 0)]
-            if len(r) >= 5:
-                scale = float(np.median(r))
-        if scale is None:
-            scale = float(np.linalg.norm(T_rel_pred[:3, 3]))
-        if not (np.isfinite(scale) and scale > 0):
-            return None
+        # The baseline: the length that best explains the map points this frame sees
+        # (a 1-D search over the scale), else the constant-velocity prediction's.
+        s0 = float(np.linalg.norm(T_rel_pred[:3, 3]))
+        if not (np.isfinite(s0) and s0 > 0):
+            s0 = self._anchor_speed or 1.0
+        scale = s0
+        if has.sum() >= 8:
+            Xh = X[has]
+            best = None
+            for cand in s0 * np.geomspace(0.1, 10.0, 61):
+                T21 = tv.T_21.copy()
+                T21[:3, 3] *= cand
+                uv_p, z_p = project_points(T21 @ ref.T_cw, Xh, self.K)
+                err = np.linalg.norm(uv_p - obs.uv[has], axis=1)
+                err[~(z_p > 0)] = np.inf
+                inl = int(np.sum(err < 2 * tc.pnp_threshold_px))
+                key = (inl, -float(np.median(err)))
+                if best is None or key > best[0]:
+                    best = (key, cand)
+            if best is not None and best[0][0] >= 8:
+                scale = float(best[1])
         T21 = tv.T_21.copy()
         T21[:3, 3] *= scale
         T = orthonormalise(T21 @ ref.T_cw)
@@ -799,7 +879,7 @@ class Odometry:
             uv_p, z_p = project_points(T, X[has], self.K)
             err = np.linalg.norm(uv_p - obs.uv[has], axis=1)
             good = (z_p > 0) & (err < 2 * tc.pnp_threshold_px)
-            if has.sum() >= 10 and good.mean() < 0.3:
+            if has.sum() >= 20 and good.mean() < 0.3:
                 return None
             keep[np.nonzero(has)[0][~good]] = False
         return T, keep, int(tv.inliers.sum())
@@ -868,8 +948,15 @@ class Odometry:
             keep[np.nonzero(chk)[0][~(d < tc.epipolar_threshold_px)]] = False
         ok_common = common & keep
         if ok_common.any():
-            parallax = float(np.median(np.linalg.norm(obs.uv[ok_common] -
-                                                      ref.uv[jr[ok_common]], axis=1)))
+            uv_ref = ref.uv[jr[ok_common]]
+            if self.config.keyframe.rotation_compensated:
+                # Parallax proper: the displacement a pure rotation does not explain.
+                R = T[:3, :3] @ ref.T_cw[:3, :3].T
+                fx, fy, cx, cy = self.K
+                Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+                q = np.c_[uv_ref, np.ones(len(uv_ref))] @ (Km @ R @ np.linalg.inv(Km)).T
+                uv_ref = q[:, :2] / q[:, 2:3]
+            parallax = float(np.median(np.linalg.norm(obs.uv[ok_common] - uv_ref, axis=1)))
         else:
             parallax = float("nan")
         ratio = float(ok_common.sum()) / max(1, len(ref.ids))
@@ -886,15 +973,21 @@ class Odometry:
                            self._colours_at(colour, gray, allobs.uv),
                            self._depth_at(dmap, allobs.uv))
             mc = self.config.mapping
+            bc = self.config.ba
+            ba_args = dict(iterations=bc.iterations, huber_px=bc.huber_px,
+                           n_fixed=bc.n_fixed, outlier_px=bc.outlier_px,
+                           min_parallax_deg=mc.min_parallax_deg,
+                           immature_weight=mc.immature_weight)
             g.points_from_depth(rec.index, mc.min_depth, mc.max_depth)
+            if bc.refine_before_triangulation:
+                # Refine the new keyframe's pose with the window first, so that the new
+                # points are triangulated from a refined pose.
+                g.bundle_adjust(**dict(ba_args, iterations=max(2, bc.iterations // 2)))
+                self._stats["ba_runs"] += 1
             g.triangulate(rec.index, min_parallax_deg=mc.min_parallax_deg,
                           max_reprojection_px=mc.max_reprojection_px,
                           immature=mc.immature_points)
-            bc = self.config.ba
-            rep = g.bundle_adjust(iterations=bc.iterations, huber_px=bc.huber_px,
-                                  n_fixed=bc.n_fixed, outlier_px=bc.outlier_px,
-                                  min_parallax_deg=mc.min_parallax_deg,
-                                  immature_weight=mc.immature_weight)
+            rep = g.bundle_adjust(**ba_args)
             self._stats["ba_runs"] += 1
             self._stats["keyframes"] += 1
             rec.kind = "keyframe"
@@ -902,7 +995,6 @@ class Odometry:
                 self._stats["ba_failures"] += 1
                 self._ba_failures += 1
                 if self._ba_failures >= 2:
-                    self._lost_count = self.config.tracking.max_lost_frames
                     self._mark_placed(rec, g.keyframes[rec.index].T_cw)
                     self._reinitialise(rec.index + 1)
                     return self._result(rec, T, True, LOST, n_inl, True,

@@ -10,7 +10,6 @@ arguments and calls these.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 import warnings
@@ -66,16 +65,24 @@ class Progress:
                 self._bar.set_postfix_str(f"{self.fps:.1f} fps, {status}", refresh=False)
             return
         now = time.perf_counter()
-        if now - self._last < 0.25 and (self.total is None or self.n < self.total):
-            return
+        done = self.total is not None and self.n >= self.total
+        tty = getattr(self.stream, "isatty", lambda: False)()
+        if tty:
+            if now - self._last < 0.25 and not done:
+                return
+        else:
+            # Not a terminal (a log file): one line per tenth of the run.
+            step = max(1, (self.total or 100) // 10)
+            if self.n % step and not done:
+                return
         self._last = now
         if self.total:
             frac = self.n / self.total
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-            text = f"\r{self.desc} [{bar}] {self.n}/{self.total} {self.fps:6.1f} fps {status:12s}"
+            text = f"{self.desc} [{bar}] {self.n}/{self.total} {self.fps:6.1f} fps {status:12s}"
         else:
-            text = f"\r{self.desc} {self.n} frames {self.fps:6.1f} fps {status:12s}"
-        self.stream.write(text)
+            text = f"{self.desc} {self.n} frames {self.fps:6.1f} fps {status:12s}"
+        self.stream.write(("\r" + text) if tty else (text.rstrip() + "\n"))
         self.stream.flush()
 
     def close(self) -> None:
@@ -83,7 +90,7 @@ class Progress:
             return
         if self._bar is not None:
             self._bar.close()
-        else:
+        elif getattr(self.stream, "isatty", lambda: False)():
             self.stream.write("\n")
             self.stream.flush()
 
@@ -102,11 +109,16 @@ class RunReport:
         return self.frames / self.seconds if self.seconds > 0 else 0.0
 
 
+def _warn(message: str) -> None:
+    warnings.warn(message, UserWarning, stacklevel=3)
+
+
 def run_sequence(seq, config: Optional[Config] = None, *, max_frames: Optional[int] = None,
                  progress: bool = True, viz: bool = False, use_depth: bool = False,
-                 **overrides) -> RunReport:
+                 warn=_warn, **overrides) -> RunReport:
     """Tracks every frame of ``seq`` (a reader from ``load_sequence`` or a synthetic
-    sequence). ``use_depth`` passes the sequence's depth maps to the tracker."""
+    sequence). ``use_depth`` passes the sequence's depth maps to the tracker; ``warn``
+    receives the message for each frame skipped (default: ``warnings.warn``)."""
     odo = Odometry(config, camera=seq.camera, **overrides)
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     viewer = _Viewer() if viz else None
@@ -116,20 +128,20 @@ def run_sequence(seq, config: Optional[Config] = None, *, max_frames: Optional[i
     for i in range(n):
         ts = float(seq.timestamps[i])
         try:
+            _check_file(_frame_path(seq, i))
             frame = seq[i]
         except (OSError, ValueError) as exc:
             name = _frame_name(seq, i)
-            warnings.warn(f"skipping frame {i} ({name}): {exc}", UserWarning, stacklevel=2)
+            warn(f"skipping frame {i} ({name}): {exc}")
             skipped.append(name)
-            odo.skip_frame(ts, reason=f"unreadable image {name}: {exc}")
+            odo.skip_frame(ts, reason=f"unreadable image: {exc}")
             bar.update(1, "skipped")
             continue
         try:
             r = odo.track(frame.image, frame.timestamp,
                           depth=frame.depth if use_depth else None)
         except ValueError as exc:
-            warnings.warn(f"frame {i} ({_frame_name(seq, i)}) rejected: {exc}", UserWarning,
-                          stacklevel=2)
+            warn(f"frame {i} ({_frame_name(seq, i)}) rejected: {exc}")
             skipped.append(_frame_name(seq, i))
             bar.update(1, "rejected")
             continue
@@ -140,6 +152,31 @@ def run_sequence(seq, config: Optional[Config] = None, *, max_frames: Optional[i
     bar.close()
     result = odo.finish()
     return RunReport(result, seconds, n, skipped, getattr(seq, "ground_truth", None))
+
+
+def _frame_path(seq, i: int) -> Optional[Path]:
+    images = getattr(seq, "_images", None)
+    if images is not None and i < len(images):
+        return Path(images[i])
+    return None
+
+
+def _check_file(path: Optional[Path]) -> None:
+    """Raises ValueError for a truncated JPEG or PNG file (OpenCV decodes those partially,
+    with the rest grey, instead of failing)."""
+    if path is None or not path.is_file():
+        return
+    suffix = path.suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".png"):
+        return
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - 64))
+        tail = f.read()
+    if suffix == ".png" and b"IEND" not in tail:
+        raise ValueError(f"{path}: truncated PNG file (no IEND chunk)")
+    if suffix in (".jpg", ".jpeg") and b"\xff\xd9" not in tail:
+        raise ValueError(f"{path}: truncated JPEG file (no end-of-image marker)")
 
 
 def _frame_name(seq, i: int) -> str:

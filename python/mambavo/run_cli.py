@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from pathlib import Path
 
 from .config import FRONTENDS, PRESETS, REFINEMENTS
@@ -71,13 +70,14 @@ def _fail(msg: str) -> int:
     return 1
 
 
-def _show_warnings(message, category, filename, lineno, file=None, line=None):
+def _print_warning(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
 def run_command(args: argparse.Namespace) -> int:
     from .config import Config
     from .data import load_sequence
+    from .odometry import check_supported
     from .eval.io import write_trajectory
     from .run import evaluate_run, format_report, plot_run, run_sequence, save_map
 
@@ -87,16 +87,16 @@ def run_command(args: argparse.Namespace) -> int:
         return _fail(f"--max-frames must be >= 1, got {args.max_frames}")
     try:
         cfg = Config.from_preset(args.preset, **_overrides(args))
-    except ValueError as exc:
+        check_supported(cfg)
+    except (ValueError, NotImplementedError) as exc:
         return _fail(str(exc))
     try:
         seq = load_sequence(args.path, stride=args.stride)
     except (OSError, ValueError) as exc:
         return _fail(f"cannot read the sequence: {exc}")
-    warnings.showwarning = _show_warnings
     try:
         report = run_sequence(seq, cfg, max_frames=args.max_frames, progress=not args.quiet,
-                              viz=args.viz, use_depth=args.use_depth)
+                              viz=args.viz, use_depth=args.use_depth, warn=_print_warning)
     except NotImplementedError as exc:
         return _fail(str(exc))
     except ImportError as exc:
@@ -130,7 +130,6 @@ def demo_command(args: argparse.Namespace) -> int:
 
     if args.frames < 30:
         return _fail(f"--frames must be >= 30, got {args.frames}")
-    warnings.showwarning = _show_warnings
     try:
         report = run_demo(args.out_dir, frames=args.frames, seed=args.seed, preset=args.preset,
                           frontend=args.frontend, progress=not args.quiet,

@@ -180,6 +180,51 @@ class TwoViewOutcome:
     triangulated: np.ndarray  # (N,) bool
     parallax_deg: float
     status: str
+    ambiguous: bool = False   # another motion explains the pair about as well (planes)
+
+
+def two_view_candidates(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, thr: float,
+                        max_reproj: float):
+    """The physically plausible motions of a pair: the essential-matrix solution and
+    those of the homography's decomposition (the planar two-fold ambiguity gives two),
+    each with its triangulation. Returns a list of (T_21, points1, valid) with distinct
+    motions, best supported first."""
+    import cv2
+
+    Km = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1]])
+    p1 = np.ascontiguousarray(uv1, dtype=np.float64)
+    p2 = np.ascontiguousarray(uv2, dtype=np.float64)
+    cands = []
+    try:
+        E, mask = cv2.findEssentialMat(p1, p2, Km, method=cv2.USAC_MAGSAC, prob=0.999,
+                                       threshold=float(thr))
+        if E is not None and E.shape[0] >= 3:
+            R1, R2, t = cv2.decomposeEssentialMat(E[:3])
+            for R in (R1, R2):
+                for sgn in (1.0, -1.0):
+                    cands.append((R, sgn * t.reshape(3)))
+        H, _ = cv2.findHomography(p1, p2, cv2.RANSAC, float(thr) * 1.25)
+        if H is not None:
+            _, Rs, ts, _ = cv2.decomposeHomographyMat(H, Km)
+            for R, tt in zip(Rs, ts):
+                if np.linalg.norm(tt) > 1e-9:
+                    cands.append((R, tt.reshape(3) / np.linalg.norm(tt)))
+    except cv2.error:
+        return []
+    out = []
+    for R, tt in cands:
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = tt / max(np.linalg.norm(tt), 1e-12)
+        X, z1, z2, par, err = triangulate_linear(p1, p2, np.eye(4), T, K)
+        valid = (z1 > 0) & (z2 > 0) & (err < max_reproj)
+        if valid.sum() < max(8, 0.6 * len(p1)):
+            continue
+        if any(_same_motion(T, o[0]) for o in out):
+            continue
+        out.append((T, X, valid))
+    out.sort(key=lambda c: -int(c[2].sum()))
+    return out
 
 
 def solve_pnp(points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray, threshold_px: float,
@@ -249,7 +294,7 @@ def solve_two_view(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, *, threshold
         tri = np.asarray(r.triangulated, bool)
         return TwoViewOutcome(bool(r.enough_parallax), from_pose7(r.pose_21),
                               np.asarray(r.inliers, bool), np.asarray(r.points3d),
-                              tri, float(r.parallax_deg), r.status)
+                              tri, float(r.parallax_deg), r.status, bool(r.ambiguous))
     return _two_view_opencv(uv1, uv2, K, threshold_px, min_parallax_deg, min_triangulated,
                             max_reprojection_px or 2 * threshold_px, seed)
 
@@ -362,4 +407,4 @@ def _two_view_opencv(uv1, uv2, K, thr, min_par, min_tri, max_reproj, seed) -> Tw
     enough = (not ambiguous and tri.sum() >= min_tri and med >= min_par and
               good.sum() >= 0.9 * inl.sum())
     pts = np.where(tri[:, None], X, np.nan)
-    return TwoViewOutcome(bool(enough), T, inl, pts, tri, med, "success")
+    return TwoViewOutcome(bool(enough), T, inl, pts, tri, med, "success", bool(ambiguous))

@@ -20,7 +20,8 @@
 //! Optionally started from a chordal initialisation (`init`, `Initialization::Chordal`).
 //!
 //! Stopping: an accepted step lowers the cost by less than `function_tolerance` relatively,
-//! or the model predicts less than that; the largest gradient entry is below
+//! or the model predicts less than that, or (after two consecutive steps whose gain ratio is
+//! within [0.75, 1.25]) the extrapolated next decrease `d_k²/d_{k−1}` is below it; the largest gradient entry is below
 //! `gradient_tolerance`; the largest step entry is below `step_tolerance`; λ exceeds 1e16
 //! (`NoProgress`); or `max_iterations` linear solves have run.
 
@@ -134,7 +135,7 @@ impl Default for Options {
         Options {
             max_iterations: 100,
             initial_lambda: 1e-8,
-            function_tolerance: 1e-12,
+            function_tolerance: 1e-10,
             gradient_tolerance: 0.0,
             step_tolerance: 1e-12,
             robust: Robust::None,
@@ -397,6 +398,8 @@ pub fn optimize<G: PoseGroup<D>, const D: usize>(graph: &PoseGraph<G, D>, opts: 
     let mut accepted = 0;
     let mut status = Status::MaxIterations;
     let mut candidate = poses.clone();
+    // Relative decrease of the last accepted, well-modelled step.
+    let mut previous: Option<f64> = None;
     if st.n_free == 0 {
         status = Status::Converged;
     }
@@ -451,10 +454,20 @@ pub fn optimize<G: PoseGroup<D>, const D: usize>(graph: &PoseGraph<G, D>, opts: 
             cost = new_cost;
             accepted += 1;
             assemble(&st, &graph.edges, &lins, robust, &mut sys);
-            if rel < opts.function_tolerance || step_max < opts.step_tolerance {
+            // Two consecutive well-modelled steps: the next decrease is about rel²/rel_prev
+            // (exact for linear convergence, an overestimate for faster), so stop when that
+            // is below the tolerance instead of paying a solve to find out.
+            let well_modelled = (0.75..=1.25).contains(&rho);
+            let extrapolated = match previous {
+                Some(prev) if well_modelled && prev > rel => rel * rel / prev,
+                _ => f64::INFINITY,
+            };
+            previous = well_modelled.then_some(rel);
+            if rel < opts.function_tolerance || extrapolated < opts.function_tolerance || step_max < opts.step_tolerance {
                 status = Status::Converged;
             }
         } else {
+            previous = None;
             if step_max < opts.step_tolerance {
                 status = Status::Converged;
                 break;

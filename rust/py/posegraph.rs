@@ -152,7 +152,7 @@ fn run<'py, G: PoseGroup<D>, const D: usize>(
 #[pyfunction]
 #[pyo3(signature = (
     poses, edges_i, edges_j, measurements, information, fixed, *, kind="se3", robust=None,
-    robust_threshold=1.0, max_iterations=100, initial_lambda=1e-8, function_tolerance=1e-12,
+    robust_threshold=1.0, max_iterations=100, initial_lambda=1e-8, function_tolerance=1e-10,
     gradient_tolerance=0.0, step_tolerance=1e-12, linear_solver="auto", initialization="given",
     information_policy="reject", repair_floor=posegraph::DEFAULT_REPAIR_FLOOR
 ))]

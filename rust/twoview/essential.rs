@@ -1,7 +1,8 @@
 //! Essential-matrix LO-RANSAC: five-point hypotheses turned into poses by decomposition and
 //! a cheirality test on the sample, MSAC on the Sampson error in pixels, local optimisation
-//! (truncated loss) and final refinement on the inliers (Cauchy loss) of `(R, t)` (|t| = 1)
-//! by Levenberg–Marquardt on the Sampson error.
+//! (truncated loss; on every hypothesis within 10 % of the best cost) and final refinement
+//! on the inliers (Cauchy loss) of `(R, t)` (|t| = 1) by Levenberg–Marquardt on the Sampson
+//! error.
 
 use super::five_point::five_point;
 use super::Views;
@@ -259,6 +260,10 @@ pub struct RansacSettings {
 }
 
 const LO_ITERATIONS: usize = 3;
+/// Local optimisation runs on every hypothesis whose MSAC cost is within this factor of the
+/// best one (not only on new bests): at high outlier rates the few all-inlier samples score
+/// alike, and the best local optimum is not always reached from the best-scoring one.
+const LO_WINDOW: f64 = 1.1;
 const FINAL_ITERATIONS: usize = 20;
 
 pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
@@ -276,8 +281,9 @@ pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
         let q2 = idx.map(|i| v.x2[i]);
         five_point(&q1, &q2, &mut es);
         for e in &es {
-            let c = msac(v, e, s.th2, best_cost);
-            if c >= best_cost {
+            let bound = best_cost * LO_WINDOW;
+            let c = msac(v, e, s.th2, bound);
+            if c >= bound {
                 continue;
             }
             // The motion with all five sample points in front of both cameras.
@@ -287,13 +293,17 @@ pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
                 continue;
             };
             let mut model = m;
-            best_cost = c;
+            let mut mc = c;
             let lo = refine(v, &model, Loss::Truncated(s.th2), LO_ITERATIONS);
             let lo_cost = cost(v, &lo, Loss::Truncated(s.th2));
-            if lo_cost < best_cost {
+            if lo_cost < mc {
                 model = lo;
-                best_cost = lo_cost;
+                mc = lo_cost;
             }
+            if mc >= best_cost {
+                continue;
+            }
+            best_cost = mc;
             best = Some(model);
             let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
             needed = required_iterations(k as f64 / n as f64, 5, s.confidence, s.max_iterations);

@@ -16,14 +16,15 @@ from typing import Optional
 import numpy as np
 
 from ..config import FrontendConfig
-from .base import MotionHint, Observations, empty_observations, in_bounds
+from .base import MotionHint, Observations, in_bounds
 
 __all__ = ["DescriptorMatcher", "ORBMatcher", "SIFTMatcher"]
 
 
 class DescriptorMatcher:
     name = "descriptor"
-    _norm = None  # cv2.NORM_HAMMING or cv2.NORM_L2
+    #: Refine keypoints with cv2.cornerSubPix (FAST corners: yes; SIFT blobs: no).
+    _refine_corners = False
 
     def __init__(self, config: Optional[FrontendConfig] = None):
         import cv2
@@ -102,6 +103,17 @@ class DescriptorMatcher:
         if desc is None or not kps:
             return np.zeros((0, 2)), None, np.zeros(0)
         uv = np.array([k.pt for k in kps], dtype=np.float64)
+        if cfg.subpixel and self._refine_corners:
+            # Keypoints detected on pyramid levels sit on that level's pixel grid: refine
+            # them to the corner on the full-resolution image.
+            import cv2
+
+            ref = cv2.cornerSubPix(gray, uv.astype(np.float32).reshape(-1, 1, 2), (3, 3),
+                                   (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+            ref = ref.reshape(-1, 2).astype(np.float64)
+            close = np.linalg.norm(ref - uv, axis=1) < 2.0
+            uv[close] = ref[close]
         ok = in_bounds(uv, gray.shape, cfg.border)
         scale = self._scale(kps)
         w = np.clip(1.0 / scale ** 2, 0.05, 1.0)
@@ -152,11 +164,12 @@ class DescriptorMatcher:
 
 class ORBMatcher(DescriptorMatcher):
     name = "orb"
+    _refine_corners = True
 
     def _make_detector(self):
         return self._cv2.ORB_create(nfeatures=2 * self.cfg.max_features, scaleFactor=1.2,
                                     nlevels=8, edgeThreshold=max(19, self.cfg.border),
-                                    fastThreshold=12)
+                                    fastThreshold=5)
 
     def _norm_type(self):
         return self._cv2.NORM_HAMMING
@@ -170,7 +183,7 @@ class SIFTMatcher(DescriptorMatcher):
 
     def _make_detector(self):
         return self._cv2.SIFT_create(nfeatures=2 * self.cfg.max_features,
-                                     contrastThreshold=0.02)
+                                     contrastThreshold=0.01)
 
     def _norm_type(self):
         return self._cv2.NORM_L2

@@ -1,7 +1,6 @@
 """``klt``: Shi-Tomasi corners tracked frame to frame by pyramidal Lucas-Kanade.
 
-Images are normalised to a common mean and contrast first (auto-exposure changes break the
-brightness constancy Lucas-Kanade relies on). Each tracked point is checked forward-backward (track to the new frame and back; the round
+Each tracked point is checked forward-backward (track to the new frame and back; the round
 trip must land within ``fb_threshold`` pixels). Chained frame-to-frame tracking drifts
 (about 0.2 px per frame under fast turns), so each track is then refined against its
 *anchor*, the keyframe image where it was detected, starting from the chained estimate
@@ -9,6 +8,10 @@ trip must land within ``fb_threshold`` pixels). Chained frame-to-frame tracking 
 ``fb_threshold`` pixels drops the track. New corners are detected only at keyframes, away
 from the surviving tracks, so each track is observed by at least two keyframes before it can
 become a map point. Anchor images are kept only while one of their tracks lives.
+
+When most tracks fail, two fallbacks run: Lucas-Kanade on both images normalised to a
+common mean and contrast (an auto-exposure change breaks brightness constancy), then a
+global homography from ORB matches as the starting point (a sudden turn).
 """
 
 from __future__ import annotations
@@ -50,21 +53,26 @@ class KLTMatcher:
         self._pending = None
 
     def track(self, gray: np.ndarray, hint: Optional[MotionHint] = None) -> Observations:
-        if self.cfg.normalise:
-            gray = self._normalise(gray)
         n = len(self._ids)
         if self._gray is None or n == 0:
             self._pending = (gray, np.zeros(0, bool), self._uv[:0])
             return empty_observations()
         guess, shift = self._predict(hint)
-        p1, ok = self._lk(gray, guess, shift)
+        p1, ok = self._lk(self._gray, gray, guess, shift)
+        if self.cfg.normalise and ok.sum() < max(30, 0.5 * n):
+            # Maybe an exposure change: Lucas-Kanade assumes constant brightness, so try
+            # again on both images normalised to a common mean and contrast.
+            p1b, okb = self._lk(self._normalise(self._gray), self._normalise(gray), guess,
+                                shift)
+            if okb.sum() > ok.sum():
+                p1, ok = p1b, okb
         if ok.sum() < max(30, 0.3 * n):
             # Tracks collapsed (a sudden turn, blur): find the global image motion with
             # ORB matches and a homography, and track again from there.
             H = self._global_motion(self._gray, gray)
             if H is not None:
                 g2, s2 = self._predict(MotionHint(homography=H))
-                p1b, okb = self._lk(gray, g2, s2)
+                p1b, okb = self._lk(self._gray, gray, g2, s2)
                 if okb.sum() > ok.sum():
                     p1, ok = p1b, okb
         uv = p1.reshape(-1, 2).astype(np.float32)
@@ -135,25 +143,25 @@ class KLTMatcher:
         alpha = 48.0 / sd
         return cv2.addWeighted(gray, alpha, gray, 0.0, 128.0 - alpha * m)
 
-    def _lk(self, gray: np.ndarray, guess, shift):
-        """Forward LK from the last accepted image (from ``guess`` when given) and the
-        forward-backward check."""
+    def _lk(self, prev: np.ndarray, gray: np.ndarray, guess, shift):
+        """Forward LK from ``prev`` (the last accepted image) to ``gray``, from ``guess``
+        when given, and the forward-backward check."""
         cv2 = self._cv2
         lk = dict(winSize=self._win, maxLevel=self.cfg.pyramid_levels, criteria=self._criteria)
         p0 = self._uv.reshape(-1, 1, 2)
         if guess is None:
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, p0, None, **lk)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, None, **lk)
         else:
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, p0, guess.copy(),
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, gray, p0, guess.copy(),
                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
         ok = st.reshape(-1).astype(bool)
         if ok.any():
             if shift is None:
-                p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1[ok], None, **lk)
+                p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1[ok], None, **lk)
             else:
                 # The backward search starts where the forward prediction came from.
                 g0 = (p1[ok].reshape(-1, 2) - shift[ok]).reshape(-1, 1, 2).astype(np.float32)
-                p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1[ok], g0,
+                p0r, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, prev, p1[ok], g0,
                                                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                                         **lk)
             fb = np.linalg.norm((p0r - p0[ok]).reshape(-1, 2), axis=1)

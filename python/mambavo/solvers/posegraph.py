@@ -129,7 +129,7 @@ def optimize_pose_graph(
     robust_threshold: Optional[float] = None,
     max_iterations: int = 100,
     initial_lambda: float = 1e-8,
-    function_tolerance: float = 1e-12,
+    function_tolerance: float = 1e-10,
     gradient_tolerance: float = 0.0,
     step_tolerance: float = 1e-12,
     linear_solver: str = "auto",
