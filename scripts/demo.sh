@@ -6,5 +6,5 @@ PYTHON="${PYTHON:-python3}"
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet .
-# Until the tracker lands this is the installation self-check; then `mambavo demo`.
+# The main job: visual odometry on a synthetic sequence made on the fly (ATE + plot).
 .venv/bin/mambavo demo

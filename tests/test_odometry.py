@@ -144,13 +144,54 @@ def test_frontends_follow_the_protocol(name, short_seq):
     assert len(m.track(gray[5])) == 0
 
 
-def test_learned_frontend_and_gmm_are_not_available_yet():
-    with pytest.raises(NotImplementedError, match="networks"):
-        Odometry(camera=Camera((100, 100, 50, 50), 100, 100), frontend="learned")
+def test_gmm_refinement_is_not_available_yet():
     with pytest.raises(NotImplementedError, match="Geometric Mamba"):
         Odometry(camera=Camera((100, 100, 50, 50), 100, 100), refine="gmm")
-    with pytest.raises(NotImplementedError, match="loop closure"):
-        Odometry(camera=Camera((100, 100, 50, 50), 100, 100), loop_closure=True)
+
+
+def _untrained_learned_matcher(tmp_path, monkeypatch):
+    from mambavo.frontends import learned
+
+    monkeypatch.setattr(learned, "default_weights_path", lambda: None)
+    with pytest.warns(UserWarning, match="untrained"):
+        return make_matcher(Config.from_preset("default", frontend="learned").frontend)
+
+
+def test_learned_frontend_snaps_matches_to_keyframe_anchors(tmp_path, monkeypatch):
+    m = _untrained_learned_matcher(tmp_path, monkeypatch)
+    assert isinstance(m, Matcher) and m.name == "learned"
+    m._scale = (2.0, 2.0)
+    m._ref_ids = np.array([10, 11, 12, 13])
+    m._ref_uv = np.array([[100.0, 50.0], [40.5, 60.2], [300.0, 200.0], [41.0, 61.0]])
+    flow = np.array([3.0, -1.5])
+    # Matches on the integer grid near anchors 0, 1 (twice: the closer serves), none near
+    # anchor 2; anchor 3 competes with anchor 1 for the same match.
+    p_r = np.array([[101.0, 50.0], [40.0, 60.0], [44.0, 60.0], [200.0, 10.0]])
+    p_t = p_r + flow
+    conf = np.array([0.5, 1.0, 0.25, 0.9])
+    ids, uv, w = m._snap(p_r, p_t, conf)
+    order = np.argsort(ids)
+    ids, uv, w = ids[order], uv[order], w[order]
+    assert ids.tolist() == [10, 11]
+    np.testing.assert_allclose(uv, m._ref_uv[[0, 1]] + flow, atol=1e-12)
+    np.testing.assert_allclose(w, [0.5 / 1.0, 1.0])
+
+
+def test_learned_frontend_runs_in_the_tracker_without_weights(short_seq, monkeypatch):
+    from mambavo.frontends import learned
+
+    monkeypatch.setattr(learned, "default_weights_path", lambda: None)
+    seq, frames = short_seq
+    with pytest.warns(UserWarning, match="untrained"):
+        odo = Odometry(camera=seq.camera, frontend="learned")
+    results = [odo.track(f.image, f.timestamp) for f in frames[:6]]
+    _assert_finite_results(results)
+    res = odo.finish()
+    assert len(res.trajectory) == 6
+    with pytest.raises(ValueError, match="frontend.weights"):
+        Odometry(camera=seq.camera, frontend="learned", frontend__weights="/nonexistent.pt")
+    with pytest.raises(ValueError, match="net_preset"):
+        Config.from_preset("default", frontend="learned", frontend__net_preset="huge")
 
 
 # --- accuracy on synthetic sequences --------------------------------------------------------

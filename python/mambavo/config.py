@@ -84,6 +84,11 @@ class FrontendConfig:
     border: int = 8
     #: Refine new corners to sub-pixel accuracy (cv2.cornerSubPix).
     subpixel: bool = True
+    #: ``learned``: checkpoint path ("" = the shipped ``mambavo/weights/default.pt``),
+    #: network preset (``mambavo.nets.config``) and torch device ("cpu", "cuda:0", ...).
+    weights: str = ""
+    net_preset: str = "default"
+    device: str = "cpu"
 
     def validate(self) -> None:
         _check(self.name in FRONTENDS, "frontend.name", f"one of {FRONTENDS}", self.name)
@@ -94,6 +99,11 @@ class FrontendConfig:
                "an odd integer >= 5", self.win_size)
         _check(0 < self.ratio <= 1, "frontend.ratio", "a number in (0, 1]", self.ratio)
         _check(self.quality < 1, "frontend.quality", "a number in (0, 1)", self.quality)
+        _check(self.net_preset in ("default", "paper"), "frontend.net_preset",
+               "'default' or 'paper'", self.net_preset)
+        _check(isinstance(self.weights, str), "frontend.weights", "a path string", self.weights)
+        _check(isinstance(self.device, str) and bool(self.device), "frontend.device",
+               "a torch device string", self.device)
 
 
 @dataclass

@@ -138,10 +138,6 @@ def check_supported(config: Config) -> None:
         raise NotImplementedError(_GMM_UNAVAILABLE)
     if config.loop_closure:
         raise NotImplementedError(_LOOP_UNAVAILABLE)
-    if config.frontend.name == "learned":
-        from .frontends.learned import LEARNED_UNAVAILABLE
-
-        raise NotImplementedError(LEARNED_UNAVAILABLE)
 
 
 def _as_camera(camera, shape) -> Camera:

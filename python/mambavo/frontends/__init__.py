@@ -6,7 +6,7 @@ name     front end
 klt      Shi-Tomasi corners + pyramidal Lucas-Kanade, forward-backward checked (default)
 orb      OpenCV ORB, ratio test + mutual check against the newest keyframe
 sift     OpenCV SIFT, same matching
-learned  GIM semi-dense matching (needs the networks; raises NotImplementedError for now)
+learned  GIM semi-dense matching, snapped to keyframe anchors (trained weights: mambavo/weights)
 ======== ==============================================================================
 
 ``make_matcher(config.frontend)`` builds one; ``MATCHERS`` is the registry.

@@ -1,0 +1,124 @@
+"""Accuracy of the odometry, every front end and refinement side by side (our Table 5).
+
+    python benches/accuracy_odometry.py                        # everything, markdown table
+    python benches/accuracy_odometry.py --frontends klt orb --synthetic-seeds 0 1
+    python benches/accuracy_odometry.py --json out.json
+
+Rows: the real development sequences in ``../shared/data/sequences`` (when present) and
+synthetic sequences from :mod:`mambavo.data.synthetic` (320x240, 90 frames, room with
+boxes, noise sigma 1; slow, fast and rotation-heavy motion; seeds from the command line).
+Columns: front end x refinement. Each cell: ATE RMSE after Sim(3) alignment over **all**
+frames (``mambavo.eval.ate``, as ``evo_ape -as``), as metres and as % of the ground-truth
+path length, and how many frames were placed. A configuration the installation cannot run
+(e.g. ``refine='gmm'`` without weights) is reported as such, not skipped silently.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from mambavo.data import load_sequence
+from mambavo.data.synthetic import make_sequence
+from mambavo.eval import ate
+from mambavo.odometry import Odometry
+
+REAL = ["tartanair_189", "kitti06_0000-0050", "hololens_000"]
+MOTIONS = ["slow", "fast", "rotation"]
+
+
+def shared_sequences() -> Optional[Path]:
+    here = Path(__file__).resolve().parent.parent
+    for cand in (here.parent / "shared" / "data" / "sequences",
+                 here / "shared" / "data" / "sequences"):
+        if cand.is_dir():
+            return cand
+    return None
+
+
+def path_length(traj) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)))
+
+
+def run_one(camera, frames, ground_truth, **overrides) -> Dict:
+    t0 = time.perf_counter()
+    try:
+        odo = Odometry(camera=camera, **overrides)
+    except NotImplementedError as exc:
+        return {"error": str(exc).split(";")[0]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for f in frames:
+            odo.track(f.image, f.timestamp)
+        res = odo.finish()
+    wall = time.perf_counter() - t0
+    a = ate(ground_truth, res.trajectory, align="sim3")
+    length = path_length(ground_truth)
+    return {"ate_m": float(a.rmse), "ate_pct": 100.0 * float(a.rmse) / length,
+            "path_m": length, "placed": int(res.placed.sum()), "frames": len(frames),
+            "keyframes": int(res.stats.get("keyframes", 0)),
+            "reinitialisations": int(res.stats.get("reinitialisations", 0)),
+            "fps": len(frames) / wall}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frontends", nargs="+", default=["klt", "orb", "sift", "learned"])
+    p.add_argument("--refine", nargs="+", default=["none", "gmm"])
+    p.add_argument("--synthetic-seeds", type=int, nargs="*", default=[0, 1, 2])
+    p.add_argument("--skip-real", action="store_true")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+
+    rows: List[tuple] = []
+    root = shared_sequences()
+    if root is not None and not args.skip_real:
+        for name in REAL:
+            if (root / name).is_dir():
+                seq = load_sequence(root / name)
+                rows.append((name, seq.camera, list(seq), seq.ground_truth))
+    for motion in MOTIONS:
+        for seed in args.synthetic_seeds:
+            seq = make_sequence(seed=seed, num_frames=90, width=320, height=240,
+                                motion=motion, scene="boxes", noise=1.0)
+            rows.append((f"synthetic {motion} s{seed}", seq.camera,
+                         [seq[i] for i in range(len(seq))], seq.ground_truth))
+
+    configs = [(fe, rf) for fe in args.frontends for rf in args.refine]
+    results: Dict[str, Dict[str, Dict]] = {}
+    for name, camera, frames, gt in rows:
+        results[name] = {}
+        for fe, rf in configs:
+            r = run_one(camera, frames, gt, frontend=fe, refine=rf)
+            results[name][f"{fe}/{rf}"] = r
+            msg = r.get("error") or (f"ATE {r['ate_m']:.3f} m ({r['ate_pct']:.2f} %), "
+                                     f"{r['placed']}/{r['frames']} placed, {r['fps']:.1f} fps")
+            print(f"{name:28s} {fe}/{rf:5s} {msg}", flush=True)
+
+    head = "| sequence | " + " | ".join(f"{fe} / {rf}" for fe, rf in configs) + " |"
+    print("\n" + head)
+    print("|---|" + "---|" * len(configs))
+    for name, _, frames, gt in rows:
+        cells = []
+        for fe, rf in configs:
+            r = results[name][f"{fe}/{rf}"]
+            if "error" in r:
+                cells.append("n/a")
+            else:
+                cells.append(f"{r['ate_m']:.3f} m ({r['ate_pct']:.1f} %)"
+                             + ("" if r["placed"] == r["frames"]
+                                else f", {r['placed']}/{r['frames']}"))
+        print(f"| {name} ({path_length(gt):.1f} m) | " + " | ".join(cells) + " |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
