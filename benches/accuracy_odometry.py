@@ -58,8 +58,12 @@ def run_one(camera, frames, ground_truth, **overrides) -> Dict:
             odo.track(f.image, f.timestamp)
         res = odo.finish()
     wall = time.perf_counter() - t0
-    a = ate(ground_truth, res.trajectory, align="sim3")
     length = path_length(ground_truth)
+    try:
+        a = ate(ground_truth, res.trajectory, align="sim3")
+    except ValueError as exc:  # e.g. every frame at one position: no alignment possible
+        return {"error": f"no ATE: {exc}", "placed": int(res.placed.sum()),
+                "frames": len(frames)}
     return {"ate_m": float(a.rmse), "ate_pct": 100.0 * float(a.rmse) / length,
             "path_m": length, "placed": int(res.placed.sum()), "frames": len(frames),
             "keyframes": int(res.stats.get("keyframes", 0)),
@@ -109,7 +113,8 @@ def main(argv=None) -> int:
         for fe, rf in configs:
             r = results[name][f"{fe}/{rf}"]
             if "error" in r:
-                cells.append("n/a")
+                cells.append("n/a" if "placed" not in r
+                             else f"failed, {r['placed']}/{r['frames']}")
             else:
                 cells.append(f"{r['ate_m']:.3f} m ({r['ate_pct']:.1f} %)"
                              + ("" if r["placed"] == r["frames"]

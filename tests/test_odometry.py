@@ -429,6 +429,13 @@ def test_cli_run_writes_trajectory_and_prints_ate(tum_folder, tmp_path, capsys):
                "kitti", "--quiet", "--stride", "2", "--max-frames", "15"])
     assert rc == 0
     assert len((tmp_path / "k.txt").read_text().splitlines()) == 15
+    rc = main(["run", str(tum_folder), "--out", str(tmp_path / "l.txt"), "--quiet",
+               "--loop-closure", "--save-map", str(tmp_path / "lmap")])
+    assert rc == 0
+    from mambavo.loop import load_map
+
+    saved = load_map(tmp_path / "lmap" / "loop_map")
+    assert len(saved.keyframes) >= 5        # every keyframe of the run went to the closer
 
 
 def test_cli_run_skips_an_unreadable_image(tum_folder, tmp_path, capsys):

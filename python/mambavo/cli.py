@@ -34,6 +34,12 @@ def _demo(args: argparse.Namespace) -> int:
     return demo_command(args)
 
 
+def _train(args: argparse.Namespace) -> int:
+    from mambavo.train.cli import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mambavo import __version__
 
@@ -59,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="visual odometry on a synthetic sequence made on the fly")
     add_demo_arguments(demo)
     demo.set_defaults(handler=_demo)
+
+    from mambavo.train.cli import add_arguments as add_train_arguments
+
+    train = sub.add_parser("train", help="train GIM + GMM through the differentiable BA (TAP)")
+    add_train_arguments(train)
+    train.set_defaults(handler=_train)
     return parser
 
 

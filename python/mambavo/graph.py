@@ -23,7 +23,7 @@ and scale), and writes the result back, pruning outlier edges and bad points.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -110,6 +110,9 @@ class PointFrameGraph:
         self._sorted_ids = np.zeros(0, np.int64)
         self._sorted_slots = np.zeros(0, np.int64)
         self._X = np.zeros((0, 3))
+        #: Called as ``on_evict(keyframe, X)`` when a keyframe leaves the window (slid out,
+        #: or dropped by :meth:`reset`), with its observations' world points (loop closure).
+        self.on_evict: Optional[Callable[[Keyframe, np.ndarray], None]] = None
 
     # --- point table ------------------------------------------------------------------------
     def _grow(self, cap: int) -> None:
@@ -285,6 +288,8 @@ class PointFrameGraph:
         window keyframe that sees them; retire (points) or release (candidates) the slots
         no window keyframe references any more."""
         kf = self.keyframes.pop(frame)
+        if self.on_evict is not None:
+            self._notify_evict(kf)
         self.history[frame].in_window = False
         self.history[frame].T_cw = kf.T_cw.copy()
         n = self._n
@@ -629,8 +634,20 @@ class PointFrameGraph:
         self._world_dirty = True
 
     # --- re-initialisation, export ----------------------------------------------------------
+    def _notify_evict(self, kf: Keyframe) -> None:
+        """Calls ``on_evict(keyframe, X)`` with the world points ``X`` (N, 3) of the
+        keyframe's observations (NaN where an observation has no point)."""
+        X = np.full((len(kf.slots), 3), np.nan)
+        ok = kf.slots >= 0
+        if ok.any():
+            X[ok] = self.world_points(kf.slots[ok])
+        self.on_evict(kf, X)
+
     def reset(self) -> None:
         """Drops the window for a re-initialisation (history and exported points kept)."""
+        if self.on_evict is not None:
+            for f in self.window_frames:
+                self._notify_evict(self.keyframes[f])
         n = self._n
         live = np.arange(n)[self.has_point]
         if len(live):

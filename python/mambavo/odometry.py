@@ -30,7 +30,7 @@ from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
-from .vo_geometry import (TwoViewOutcome, interpolate_pose, invert, orthonormalise,
+from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert, orthonormalise,
                           sampson_distance, solve_pnp, solve_two_view, solver_backend,
                           to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
@@ -45,8 +45,6 @@ STATUSES = (INITIALISING, TRACKING, LOST, RECOVERED)
 _GMM_UNAVAILABLE = (
     "refine='gmm' needs the Geometric Mamba Module (paper §3.2, issue 6), which is not part "
     "of this installation yet; use refine='none' (robust BA with the matcher's weights)")
-_LOOP_UNAVAILABLE = ("loop closure (MambaVO++, issue 9) is not implemented yet; run "
-                     "without loop_closure")
 
 
 @dataclass(frozen=True)
@@ -136,8 +134,6 @@ def check_supported(config: Config) -> None:
     not built yet (the networks, loop closure)."""
     if config.refine == "gmm":
         raise NotImplementedError(_GMM_UNAVAILABLE)
-    if config.loop_closure:
-        raise NotImplementedError(_LOOP_UNAVAILABLE)
 
 
 def _as_camera(camera, shape) -> Camera:
@@ -182,6 +178,12 @@ class Odometry:
         check_supported(config)
         self.config = config
         self.matcher = make_matcher(config.frontend)
+        # Loop closure (MambaVO++): grey images of recent frames and of window keyframes
+        # (the closer extracts ORB from a keyframe when it leaves the window).
+        self._closer = None
+        self._recent_gray: Dict[int, np.ndarray] = {}
+        self._kf_gray: Dict[int, np.ndarray] = {}
+        self._loop_sent: set = set()
         self.graph: Optional[PointFrameGraph] = None
         self._camera_arg = camera
         self.camera: Optional[Camera] = None
@@ -228,6 +230,11 @@ class Odometry:
         self.graph = PointFrameGraph(self.K, window=kc.window, parallax_px=kc.parallax_px,
                                      max_skipped=kc.max_skipped,
                                      min_tracked_ratio=kc.min_tracked_ratio)
+        if self.config.loop_closure:
+            from .loop import LoopCloser
+
+            self._closer = LoopCloser(self.K)
+            self.graph.on_evict = self._keyframe_to_loop_closer
 
     # --- input validation -------------------------------------------------------------------
     def _check_timestamp(self, timestamp) -> float:
@@ -352,9 +359,91 @@ class Odometry:
         if float(gray.std()) < self.config.tracking.min_image_std:
             return self._unplaced(rec, "featureless image (all black, all white or uniform)",
                                   count=False)
+        if self._closer is not None:
+            self._loop_before(index, gray)
         if self._state == INITIALISING:
-            return self._initialise(rec, gray, colour, dmap)
-        return self._track(rec, gray, colour, dmap)
+            result = self._initialise(rec, gray, colour, dmap)
+        else:
+            result = self._track(rec, gray, colour, dmap)
+        if self._closer is not None:
+            self._loop_after()
+        return result
+
+    # --- loop closure -----------------------------------------------------------------------
+    def _loop_before(self, index: int, gray: np.ndarray) -> None:
+        """Takes a published loop correction (if any) and keeps this frame's grey image
+        while it may still become a keyframe (the bootstrap makes earlier frames ones)."""
+        corr = self._closer.poll()
+        if corr is not None:
+            self._apply_loop_correction(corr)
+        self._recent_gray[index] = gray
+        keep = self.config.init.max_frames + 2
+        for old in [i for i in self._recent_gray if i <= index - keep]:
+            del self._recent_gray[old]
+
+    def _loop_after(self) -> None:
+        for f in self.graph.window_frames:
+            if f not in self._kf_gray and f in self._recent_gray:
+                self._kf_gray[f] = self._recent_gray[f]
+
+    def _keyframe_to_loop_closer(self, kf, X: np.ndarray) -> None:
+        """``graph.on_evict``: a keyframe left the window (its pose is final): queue it."""
+        gray = self._kf_gray.pop(kf.frame, None)
+        if gray is None or kf.frame in self._loop_sent:
+            return
+        self._loop_sent.add(kf.frame)
+        ok = np.all(np.isfinite(X), axis=1)
+        self._closer.add_keyframe(kf.frame, kf.timestamp, gray, invert(kf.T_cw),
+                                  points2d=kf.uv[ok], points3d=X[ok])
+
+    def _apply_loop_correction(self, corr) -> None:
+        """Maps the history, the window (its poses and inverse depths) and the relative
+        frames into the corrected frame: keyframe i by its Sim(3) C_i, everything newer
+        than the closer's graph (the window) by the tail correction."""
+        g = self.graph
+        sigma: Dict[int, float] = {}
+        window = set(g.window_frames)
+        for f, hrec in g.history.items():
+            index = None if f in window else f
+            pose7, s = corr.apply_to_pose(invert(hrec.T_cw), index)
+            T_cw = invert(from_pose7(pose7))
+            sigma[f] = s
+            if f in window:
+                g.set_pose(f, T_cw)
+            else:
+                hrec.T_cw = orthonormalise(T_cw)
+        if window:
+            s_tail = float(corr.tail[7])
+            n = g._n
+            g.inv_depth[:n] = g.inv_depth[:n] / s_tail
+            g._world_dirty = True
+        for f in self._frames:
+            if f.kind == "relative" and f.T_rel is not None and f.ref in sigma:
+                f.T_rel = f.T_rel.copy()
+                f.T_rel[:3, 3] *= sigma[f.ref]
+        self._last_placed = [(i, self._correct_T_cw(corr, T)) for i, T in self._last_placed]
+        if self._matcher_T is not None:
+            self._matcher_T = self._correct_T_cw(corr, self._matcher_T)
+        if self._anchor is not None:
+            self._anchor = self._correct_T_cw(corr, self._anchor)
+        self._stats["loop_corrections"] = self._stats.get("loop_corrections", 0) + 1
+        self._stats["loops"] = len(corr.loops)
+
+    @staticmethod
+    def _correct_T_cw(corr, T_cw: np.ndarray) -> np.ndarray:
+        pose7, _ = corr.apply_to_pose(invert(T_cw), None)
+        return invert(from_pose7(pose7))
+
+    @property
+    def loop_closer(self):
+        """The :class:`mambavo.loop.LoopCloser` (``loop_closure=True``), else None: its
+        ``loops``, ``stats``, ``save_map(dir)`` and ``relocalise(image)``."""
+        return self._closer
+
+    def close(self) -> None:
+        """Stops the loop closer's thread (if any); :meth:`finish` still works after."""
+        if self._closer is not None:
+            self._closer.close()
 
     def skip_frame(self, timestamp: Optional[float] = None, reason: str = "skipped") -> None:
         """Records a frame that could not even be read (e.g. a corrupt file): it is in the
@@ -394,7 +483,16 @@ class Odometry:
     def finish(self) -> OdometryResult:
         """The trajectory of every frame, keyframes, the point cloud and the reports.
 
-        Can be called at any time (it does not stop the tracker)."""
+        Can be called at any time (it does not stop the tracker). With loop closure, the
+        window's keyframes are handed to the loop closer too, its queue is drained and the
+        last correction is applied first."""
+        if self._closer is not None and self.graph is not None:
+            for f in self.graph.window_frames:
+                self.graph._notify_evict(self.graph.keyframes[f])
+            self._closer.flush()
+            corr = self._closer.poll()
+            if corr is not None:
+                self._apply_loop_correction(corr)
         n = len(self._frames)
         T_cw = np.zeros((n, 4, 4))
         placed = np.zeros(n, bool)

@@ -103,6 +103,8 @@ class RunReport:
     skipped: List[str] = field(default_factory=list)
     ground_truth: Any = None
     metrics: Dict[str, Any] = field(default_factory=dict)
+    #: the loop closer of a ``--loop-closure`` run (closed; its map can still be saved)
+    loop_closer: Any = None
 
     @property
     def fps(self) -> float:
@@ -151,7 +153,9 @@ def run_sequence(seq, config: Optional[Config] = None, *, max_frames: Optional[i
     seconds = time.perf_counter() - t0
     bar.close()
     result = odo.finish()
-    return RunReport(result, seconds, n, skipped, getattr(seq, "ground_truth", None))
+    odo.close()
+    return RunReport(result, seconds, n, skipped, getattr(seq, "ground_truth", None),
+                     loop_closer=odo.loop_closer)
 
 
 def _frame_path(seq, i: int) -> Optional[Path]:
@@ -248,7 +252,9 @@ def plot_run(report: RunReport, path) -> bool:
 
 
 def save_map(report: RunReport, folder) -> Path:
-    """Writes ``points.ply``, ``keyframes.txt`` (TUM) and ``trajectory.txt`` (TUM)."""
+    """Writes ``points.ply``, ``keyframes.txt`` (TUM) and ``trajectory.txt`` (TUM); with
+    loop closure also ``loop_map/`` (keyframes with ORB features and bag-of-words vectors,
+    for :func:`mambavo.loop.load_map` and relocalisation)."""
     from .eval.io import write_trajectory
 
     d = Path(folder)
@@ -258,6 +264,8 @@ def save_map(report: RunReport, folder) -> Path:
     if res.keyframes is not None:
         write_trajectory(d / "keyframes.txt", res.keyframes, "tum")
     write_trajectory(d / "trajectory.txt", res.trajectory, "tum")
+    if report.loop_closer is not None:
+        report.loop_closer.save_map(d / "loop_map")
     return d
 
 

@@ -26,7 +26,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a sequence folder or video (any format load_sequence reads)")
     _common(parser)
     parser.add_argument("--loop-closure", action="store_true",
-                        help="MambaVO++ loop closure (not implemented yet)")
+                        help="MambaVO++ loop closure (ORB bag-of-words, PnP-verified Sim(3) loops, pose graph; background thread)")
     parser.add_argument("--stride", type=int, default=1, metavar="N",
                         help="use every N-th frame (default 1)")
     parser.add_argument("--max-frames", type=int, default=None, metavar="N",

@@ -35,8 +35,9 @@ from .base import MotionHint, Observations
 
 __all__ = ["LearnedMatcher", "load_gim", "default_weights_path", "SNAP_PX"]
 
-#: Largest distance (working-resolution pixels) between an anchor and the match serving it.
-SNAP_PX = 2.5
+#: Largest distance (working-resolution pixels) between an anchor and the match serving it
+#: (a match sits anywhere in its 8 px coarse cell; anchors are at the cell centres).
+SNAP_PX = 6.0
 
 
 def default_weights_path() -> Optional[Path]:
