@@ -93,12 +93,15 @@ def bench_speed(frontends, n_frames: int, out: dict) -> None:
     rows = out.setdefault("speed", [])
     for fe in frontends:
         fps, res = time_tracking(seq.camera, frames, fe)
-        a = ate(seq.ground_truth, res.trajectory, align="sim3")
+        try:
+            rel = 100 * ate(seq.ground_truth, res.trajectory, align="sim3").rmse / path
+        except ValueError:   # nothing placed: no alignment
+            rel = float("nan")
         rows.append(dict(sequence=f"synthetic 640x480 ({n_frames} frames)", frontend=fe,
                          fps=fps, placed=int(res.placed.sum()), frames=len(frames),
-                         ate_m=a.rmse, ate_percent=100 * a.rmse / path))
-        print(f"synthetic 640x480  {fe:5s} {fps:6.1f} frames/s  placed {res.placed.sum()}/"
-              f"{len(frames)}  ATE {100 * a.rmse / path:.2f} % of the path", flush=True)
+                         ate_percent=rel))
+        print(f"synthetic 640x480  {fe:7s} {fps:6.1f} frames/s  placed {res.placed.sum()}/"
+              f"{len(frames)}  ATE {rel:.2f} % of the path", flush=True)
     tart = shared_data() / "sequences" / "tartanair_189"
     if not tart.is_dir():
         print(f"(TartanAir not found at {tart}: skipped)")
@@ -110,12 +113,15 @@ def bench_speed(frontends, n_frames: int, out: dict) -> None:
     for fe in frontends:
         fps, res = time_tracking(tseq.camera, tframes, fe)
         fps_io, _ = time_tracking(tseq.camera, tseq.__getitem__, fe, warmup=len(tseq))
-        a = ate(tseq.ground_truth, res.trajectory, align="sim3")
+        try:
+            a_m = ate(tseq.ground_truth, res.trajectory, align="sim3").rmse
+        except ValueError:
+            a_m = float("nan")
         rows.append(dict(sequence="tartanair_189 640x480", frontend=fe, fps=fps,
                          fps_with_decode=fps_io, placed=int(res.placed.sum()),
-                         frames=len(tframes), ate_m=a.rmse))
-        print(f"tartanair_189      {fe:5s} {fps:6.1f} frames/s ({fps_io:.1f} with JPEG "
-              f"decode)  placed {res.placed.sum()}/{len(tframes)}  ATE {a.rmse:.3f} m",
+                         frames=len(tframes), ate_m=a_m))
+        print(f"tartanair_189      {fe:7s} {fps:6.1f} frames/s ({fps_io:.1f} with JPEG "
+              f"decode)  placed {res.placed.sum()}/{len(tframes)}  ATE {a_m:.3f} m",
               flush=True)
 
 
@@ -165,8 +171,15 @@ def main(argv=None) -> int:
     p.add_argument("--skip-memory", action="store_true")
     p.add_argument("--skip-speed", action="store_true")
     p.add_argument("--json", default=None, help="write the numbers to this JSON file")
+    p.add_argument("--torch-threads", type=int, default=None,
+                   help="torch intra-op threads for the learned front end (default: torch's)")
     args = p.parse_args(argv)
     import cv2
+
+    if args.torch_threads:
+        import torch
+
+        torch.set_num_threads(args.torch_threads)
 
     print(f"cores: {os.cpu_count()}, OpenCV threads: {cv2.getNumThreads()}, "
           f"load average: {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "")

@@ -468,8 +468,8 @@ def test_cli_errors(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("hello")
     assert main(["run", str(tmp_path / "notes.txt"), "--quiet"]) == 1
     assert "not a sequence" in capsys.readouterr().err
-    assert main(["run", str(tmp_path), "--quiet", "--loop-closure"]) == 1
-    assert "not implemented" in capsys.readouterr().err
+    assert main(["run", str(tmp_path / "notes.txt"), "--quiet", "--refine", "gmm"]) == 1
+    assert "Geometric Mamba" in capsys.readouterr().err
 
 
 def test_cli_demo(tmp_path, capsys):
