@@ -89,6 +89,9 @@ class FrontendConfig:
     weights: str = ""
     net_preset: str = "default"
     device: str = "cpu"
+    #: ``learned``: coarse match confidence threshold (lower than the matcher's own 0.2:
+    #: PnP-RANSAC removes the extra outliers, and more matches keep the tracks alive).
+    match_threshold: float = 0.05
 
     def validate(self) -> None:
         _check(self.name in FRONTENDS, "frontend.name", f"one of {FRONTENDS}", self.name)
@@ -104,6 +107,8 @@ class FrontendConfig:
         _check(isinstance(self.weights, str), "frontend.weights", "a path string", self.weights)
         _check(isinstance(self.device, str) and bool(self.device), "frontend.device",
                "a torch device string", self.device)
+        _check(0.0 <= self.match_threshold < 1.0, "frontend.match_threshold",
+               "a number in [0, 1)", self.match_threshold)
 
 
 @dataclass

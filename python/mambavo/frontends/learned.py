@@ -64,8 +64,12 @@ def _gim_state(blob) -> Tuple[Optional[dict], dict]:
                      "'gim.'-prefixed keys under 'model')")
 
 
-def load_gim(weights: Optional[str], preset: str = "default", device: str = "cpu"):
-    """(GIM module in eval mode, whether trained weights were loaded)."""
+def load_gim(weights: Optional[str], preset: str = "default", device: str = "cpu",
+             match_threshold: Optional[float] = None):
+    """(GIM module in eval mode, whether trained weights were loaded); ``match_threshold``
+    replaces the matcher's coarse confidence threshold."""
+    from dataclasses import replace
+
     import torch
 
     from ..nets.config import get_config
@@ -82,6 +86,8 @@ def load_gim(weights: Optional[str], preset: str = "default", device: str = "cpu
         net_cfg, state = _gim_state(blob)
         if isinstance(net_cfg, dict) and net_cfg.get("name") in ("default", "paper"):
             cfg = get_config(net_cfg["name"])
+    if match_threshold is not None:
+        cfg = replace(cfg, matcher=replace(cfg.matcher, threshold=float(match_threshold)))
     torch.manual_seed(0)  # deterministic untrained weights
     gim = GIM(cfg)
     if state is not None:
@@ -101,7 +107,7 @@ class LearnedMatcher:
         self._torch = torch
         self.device = self.cfg.device
         self.gim, self.trained = load_gim(self.cfg.weights or None, self.cfg.net_preset,
-                                          self.device)
+                                          self.device, self.cfg.match_threshold)
         if not self.trained:
             warnings.warn("frontend 'learned': no trained weights found (frontend.weights "
                           "and mambavo/weights/default.pt); the matcher is untrained and "
