@@ -4,6 +4,7 @@
 //! bindings that maturin builds into `mambavo._core`.
 
 pub mod ba;
+pub mod bow;
 pub mod camera;
 pub mod error;
 pub mod keyframe;

@@ -9,6 +9,8 @@ scale or focal length <= 0), naming the argument. Conventions: docs/conventions.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import numpy.typing as npt
 
@@ -233,3 +235,74 @@ class KeyframeWindow:
 
 def median_parallax(pixels_a: F64, pixels_b: F64) -> float:
     """Median of ‖b_i − a_i‖ over (N, 2) pixel arrays."""
+
+# Place recognition (rust/bow.rs). Private: the documented API is mambavo.loop.vocabulary
+# (Vocabulary, BowVector, BowDatabase), which wraps these. Descriptors are (N, 32) uint8
+# (N may be 0); BoW vectors are (words int32 strictly increasing, weights float64).
+U8 = npt.NDArray[np.uint8]
+I32 = npt.NDArray[np.int32]
+I64 = npt.NDArray[np.int64]
+
+class BowVocabulary:
+    @staticmethod
+    def from_arrays(
+        k: int, levels: int, centroids: U8, children: I32, node_word: I32, idf: F64, info: str
+    ) -> BowVocabulary:
+        """children: the (n, k) table flattened row-major (−1 for none), canonical layout."""
+    @staticmethod
+    def load(path: str | os.PathLike[str]) -> BowVocabulary:
+        """Reads a `.bin` file; ValueError naming it when truncated, corrupt or foreign."""
+    def save(self, path: str | os.PathLike[str]) -> None: ...
+    def to_bytes(self) -> bytes: ...
+    @staticmethod
+    def from_bytes(data: bytes, name: str = "<bytes>") -> BowVocabulary: ...
+    @staticmethod
+    def train(
+        descriptors: U8,
+        offsets: I64,
+        k: int,
+        levels: int,
+        seed: int = 0,
+        iterations: int = 10,
+        info: str = "",
+        threads: int | None = None,
+    ) -> BowVocabulary:
+        """k-majority tree; image i is descriptors[offsets[i]:offsets[i+1]]; same result for
+        any `threads`."""
+    def words_of(self, descriptors: U8) -> I32: ...
+    def transform(self, descriptors: U8) -> tuple[I32, F64]: ...
+    @property
+    def k(self) -> int: ...
+    @property
+    def levels(self) -> int: ...
+    @property
+    def num_nodes(self) -> int: ...
+    @property
+    def num_words(self) -> int: ...
+    @property
+    def info(self) -> str: ...
+    def centroids(self) -> U8: ...
+    def children(self) -> I32: ...
+    def node_word(self) -> I32: ...
+    def idf(self) -> F64: ...
+
+class BowInvertedFile:
+    def __init__(self, num_words: int) -> None: ...
+    def add(self, key: int, timestamp: float, words: I32, weights: F64) -> int: ...
+    def scores(self, words: I32, weights: F64) -> F64: ...
+    def query(
+        self,
+        words: I32,
+        weights: F64,
+        max_results: int | None = None,
+        min_score: float = 0.0,
+        max_key: int | None = None,
+        max_timestamp: float | None = None,
+    ) -> tuple[I64, F64, F64]:
+        """(keys, timestamps, scores), best first; ties: smaller key first."""
+    @property
+    def num_words(self) -> int: ...
+    def __len__(self) -> int: ...
+
+def bow_score(words_a: I32, weights_a: F64, words_b: I32, weights_b: F64) -> float:
+    """DBoW2's L1 score Σ min(a_i, b_i)."""

@@ -40,6 +40,12 @@ def _train(args: argparse.Namespace) -> int:
     return run(args)
 
 
+def _vocab(args: argparse.Namespace) -> int:
+    from mambavo.loop.train_vocabulary import vocab_command
+
+    return vocab_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mambavo import __version__
 
@@ -71,6 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train GIM + GMM through the differentiable BA (TAP)")
     add_train_arguments(train)
     train.set_defaults(handler=_train)
+
+    from mambavo.loop.train_vocabulary import add_build_arguments
+
+    vocab = sub.add_parser("vocab", help="ORB vocabulary for loop closure (place recognition)")
+    vocab_sub = vocab.add_subparsers(dest="vocab_command", required=True, metavar="ACTION")
+    vocab_build = vocab_sub.add_parser("build", help="train a vocabulary tree on images, folders or sequences")
+    add_build_arguments(vocab_build)
+    vocab_build.set_defaults(handler=_vocab)
     return parser
 
 

@@ -231,9 +231,10 @@ class Odometry:
                                      max_skipped=kc.max_skipped,
                                      min_tracked_ratio=kc.min_tracked_ratio)
         if self.config.loop_closure:
-            from .loop import LoopCloser
+            from .loop import CovisibilityIndex, LoopCloser
 
             self._closer = LoopCloser(self.K)
+            self._covisibility = CovisibilityIndex()
             self.graph.on_evict = self._keyframe_to_loop_closer
 
     # --- input validation -------------------------------------------------------------------
@@ -393,8 +394,13 @@ class Odometry:
             return
         self._loop_sent.add(kf.frame)
         ok = np.all(np.isfinite(X), axis=1)
+        # Covisible = earlier keyframes sharing map points (ORB-SLAM's reference for the
+        # place-recognition score); track ids are the map points' identities.
+        ids = kf.ids[ok]
+        covisible = self._covisibility.covisible(ids)
+        self._covisibility.add(kf.frame, ids)
         self._closer.add_keyframe(kf.frame, kf.timestamp, gray, invert(kf.T_cw),
-                                  points2d=kf.uv[ok], points3d=X[ok])
+                                  points2d=kf.uv[ok], points3d=X[ok], covisible=covisible)
 
     def _apply_loop_correction(self, corr) -> None:
         """Maps the history, the window (its poses and inverse depths) and the relative

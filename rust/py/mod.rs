@@ -2,6 +2,7 @@
 //! No algorithm lives here.
 
 mod ba;
+mod bow;
 mod geometric;
 mod keyframe;
 mod lie;
@@ -16,5 +17,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     ba::register(m)?;
     posegraph::register(m)?;
     keyframe::register(m)?;
+    bow::register(m)?;
     Ok(())
 }

@@ -298,3 +298,58 @@ pub fn float_row(obj: &Bound<'_, PyAny>, name: &str, len: usize) -> PyResult<Vec
 pub fn to_numpy_bool<'py>(py: Python<'py>, data: Vec<bool>) -> Bound<'py, numpy::PyArray1<bool>> {
     data.into_pyarray(py)
 }
+
+/// Validates a C-contiguous `(N, width)` uint8 array (N may be 0), e.g. ORB descriptors,
+/// and copies its bytes out. Returns the bytes and N.
+pub fn u8_rows(obj: &Bound<'_, PyAny>, name: &str, width: usize) -> PyResult<(Vec<u8>, usize)> {
+    let py = obj.py();
+    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
+        let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of uint8, got {ty}"))
+    })?;
+    if !arr.dtype().is_equiv_to(&dtype::<u8>(py)) {
+        return Err(PyTypeError::new_err(format!("{name} must have dtype uint8, got {}", arr.dtype())));
+    }
+    let shape = arr.shape().to_vec();
+    if shape.len() != 2 || shape[1] != width {
+        return Err(PyValueError::new_err(format!(
+            "{name} must have shape (N, {width}), got {}",
+            shape_text(&shape)
+        )));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
+        )));
+    }
+    let typed = arr.cast::<PyArrayDyn<u8>>()?;
+    let view = typed.try_readonly()?;
+    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?.to_vec();
+    Ok((data, shape[0]))
+}
+
+/// Validates a C-contiguous 1-D array of element type `T` (it may be empty) and copies it
+/// out; finiteness and ranges are the caller's to check.
+pub fn vector_1d<T: numpy::Element + Copy>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<T>> {
+    let py = obj.py();
+    let want = dtype::<T>(py);
+    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
+        let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of {want}, got {ty}"))
+    })?;
+    if !arr.dtype().is_equiv_to(&want) {
+        return Err(PyTypeError::new_err(format!("{name} must have dtype {want}, got {}", arr.dtype())));
+    }
+    let shape = arr.shape().to_vec();
+    if shape.len() != 1 {
+        return Err(PyValueError::new_err(format!("{name} must have shape (N,), got {}", shape_text(&shape))));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
+        )));
+    }
+    let typed = arr.cast::<numpy::PyArray1<T>>()?;
+    let view = typed.try_readonly()?;
+    Ok(view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?.to_vec())
+}

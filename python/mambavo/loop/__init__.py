@@ -7,6 +7,7 @@ Nothing is loaded at import time; the shipped vocabulary is read on first use
 """
 
 from mambavo.loop.closer import LoopCloser, LoopClosureConfig, LoopClosureError, LoopCorrection, optimize_keyframe_graph
+from mambavo.loop.covisibility import CovisibilityIndex
 from mambavo.loop.features import Features, describe_points, extract_orb, hamming, match_descriptors
 from mambavo.loop.keyframe import Keyframe
 from mambavo.loop.map import KeyframeMap, RelocalisationResult, load_map, make_keyframe, write_ply
@@ -18,6 +19,7 @@ from mambavo.loop.vocabulary import (
 
 __all__ = [
     "LoopCloser", "LoopClosureConfig", "LoopClosureError", "LoopCorrection", "optimize_keyframe_graph",
+    "CovisibilityIndex",
     "Features", "describe_points", "extract_orb", "hamming", "match_descriptors", "Keyframe",
     "KeyframeMap", "RelocalisationResult", "load_map", "make_keyframe", "write_ply",
     "LoopConstraint", "VerifyConfig", "verify_loop",

@@ -38,7 +38,7 @@ from mambavo.loop._util import (
 )
 from mambavo.loop.map import KeyframeMap, make_keyframe
 from mambavo.loop.verify import LoopConstraint, VerifyConfig, verify_loop
-from mambavo.loop.vocabulary import LoopDetector, Vocabulary, default_vocabulary
+from mambavo.loop.vocabulary import LoopDetector, Vocabulary, _check_covisible, default_vocabulary
 
 __all__ = ["LoopCloser", "LoopClosureConfig", "LoopCorrection", "LoopClosureError", "optimize_keyframe_graph"]
 
@@ -208,7 +208,7 @@ class LoopCloser:
 
     # --- caller API ---------------------------------------------------------------------------
     def add_keyframe(self, index: int, timestamp: float, image: np.ndarray, pose, *, points2d=None, depths=None,
-                     points3d=None, depth_map=None) -> None:
+                     points3d=None, depth_map=None, covisible=None) -> None:
         """Queues a keyframe.
 
         Args:
@@ -220,6 +220,11 @@ class LoopCloser:
             points2d: (M, 2) the tracker's keypoints in this keyframe, with ``depths`` (M,)
                 (z in this keyframe's camera; NaN = unknown) or ``points3d`` (M, 3) world points.
             depth_map: H×W depths (RGB-D, depth prior, synthetic), ≤ 0 / NaN = unknown.
+            covisible: the ``index`` values of earlier keyframes that share map points with
+                this one (ORB-SLAM's covisible keyframes). Place recognition normalises a
+                candidate's score by the best score to those of them already added, and
+                never proposes them as loop candidates. None (or none of them known): the
+                previous ``config.reference_keyframes`` keyframes are the reference.
         Raises ``ValueError`` / ``TypeError`` naming the bad argument, or `LoopClosureError`
         when the worker has failed.
         """
@@ -231,6 +236,8 @@ class LoopCloser:
         gray = as_gray_image(image)
         pose = as_pose(pose)
         msg = {"index": index, "timestamp": timestamp, "image": np.array(image, copy=True), "pose": pose}
+        if covisible is not None:
+            msg["covisible"] = tuple(sorted(_check_covisible(covisible)))
         if points2d is not None:
             msg["points2d"] = as_real_array(points2d, "points2d", (None, 2))
             m = len(msg["points2d"])
@@ -377,7 +384,7 @@ class LoopCloser:
                 z = sim3_inverse_matrix(sim3_to_matrix(prev.sim3)) @ sim3_to_matrix(kf.sim3)
                 self._edges.append((len(self.map) - 1, len(self.map), matrix_to_sim3(z), self.config.odometry_weight))
         t1 = time.perf_counter()
-        det = self.detector.detect(kf.index, kf.timestamp, kf.bow)
+        det = self.detector.detect(kf.index, kf.timestamp, kf.bow, covisible=msg.get("covisible"))
         with self._lock:
             self.map.add(kf)
         t2 = time.perf_counter()

@@ -7,19 +7,26 @@
   frequency ``idf = log(N / n_i)`` over the N training images. An image becomes a sparse
   TF-IDF vector, L1-normalised; two vectors score ``s = 1 - ½‖v - w‖₁ = Σ_i min(v_i, w_i)``
   in [0, 1].
-* Files are ``.npz`` archives read with ``np.load(allow_pickle=False)``; a corrupt or
-  foreign file raises ``ValueError`` naming the path.
+* The hot paths run in Rust (``rust/bow.rs`` through `mambavo._core`): tree descent,
+  TF-IDF, the L1 score, the inverted file and training (parallel, deterministic for any
+  thread count). `mambavo.loop._reference` keeps the numpy versions as a test reference.
+* Files: the compact binary ``.bin`` format (read and written in Rust, see
+  ``docs/loop_closure.md``) and, for older files, ``.npz`` archives read with
+  ``np.load(allow_pickle=False)``. A corrupt, truncated or foreign file raises
+  ``ValueError`` naming the path.
 * `BowDatabase`: an inverted file (word → entries with their weights) that scores a query
   against every entry sharing a word.
 * `LoopDetector`: loop candidates as DBoW2 / ORB-SLAM select them — entries of the most
   recent keyframes (``min_keyframe_gap``) or seconds (``min_time_gap``) are excluded; a raw
-  score is normalised by the score of the query to its previous keyframe(s) (the best
-  covisible neighbour); a candidate is accepted only once ``consistency`` consecutive
-  queries have produced candidates near each other (temporal consistency).
+  score is normalised by the score of the query to its best covisible neighbour (or, without
+  covisibility, its previous keyframe(s)); a candidate is accepted only once
+  ``consistency`` consecutive queries have produced candidates near each other (temporal
+  consistency).
 """
 
 from __future__ import annotations
 
+import collections.abc
 import hashlib
 import json
 import os
@@ -30,18 +37,19 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from mambavo import _core
 from mambavo.loop._util import check_int, check_real
-from mambavo.loop.features import DESCRIPTOR_BYTES, hamming_matrix
+from mambavo.loop.features import DESCRIPTOR_BYTES
 
 __all__ = [
     "BowVector", "Vocabulary", "BowDatabase", "QueryResult", "LoopDetector", "LoopCandidate",
-    "DetectionResult", "default_vocabulary", "DEFAULT_VOCABULARY_PATH",
+    "DetectionResult", "default_vocabulary", "DEFAULT_VOCABULARY_PATH", "BIN_MAGIC",
 ]
 
 FORMAT = "mambavo-orb-vocabulary"
 FORMAT_VERSION = 1
-DEFAULT_VOCABULARY_PATH = Path(__file__).resolve().parent / "data" / "orb_vocabulary_k8_l5.npz"
-_BIG = np.int32(1 << 20)
+BIN_MAGIC = b"MVOVOCAB"
+DEFAULT_VOCABULARY_PATH = Path(__file__).resolve().parent / "data" / "orb_vocabulary_k8_l5.bin"
 
 
 def _check_descriptors(descriptors, name: str = "descriptors") -> np.ndarray:
@@ -65,50 +73,24 @@ class BowVector:
     def __len__(self) -> int:
         return int(self.words.size)
 
+    def arrays(self) -> Tuple[np.ndarray, np.ndarray]:
+        """``(words int32, weights float64)``, contiguous (what the Rust core takes)."""
+        w, v = self.words, self.weights
+        if w.dtype != np.int32 or not w.flags.c_contiguous:
+            w = np.ascontiguousarray(w, dtype=np.int32)
+        if v.dtype != np.float64 or not v.flags.c_contiguous:
+            v = np.ascontiguousarray(v, dtype=np.float64)
+        return w, v
+
     def score(self, other: "BowVector") -> float:
         """DBoW2's L1 score ``1 - ½‖v - w‖₁`` in [0, 1]."""
         if not isinstance(other, BowVector):
             raise TypeError(f"other must be a BowVector, got {type(other).__name__}")
-        _, ia, ib = np.intersect1d(self.words, other.words, assume_unique=True, return_indices=True)
-        return float(np.minimum(self.weights[ia], other.weights[ib]).sum())
+        return _core.bow_score(*self.arrays(), *other.arrays())
 
 
-# --- training ------------------------------------------------------------------------------
-def _majority(desc: np.ndarray) -> np.ndarray:
-    """Bitwise majority vote of (M, 32) descriptors (ties give 0)."""
-    bits = np.unpackbits(desc, axis=1)
-    count = bits.sum(axis=0, dtype=np.int64)
-    return np.packbits((2 * count > len(desc)).astype(np.uint8))
-
-
-def _kmajority(desc: np.ndarray, k: int, rng: np.random.Generator, iterations: int) -> List[np.ndarray]:
-    """Index arrays of the (non-empty) clusters of ``desc`` under k-majority."""
-    m = len(desc)
-    # k-means++ seeding on Hamming distances (D² sampling).
-    centres = [desc[int(rng.integers(m))]]
-    dmin = hamming_matrix(desc, centres[0][None])[:, 0].astype(np.float64)
-    for _ in range(1, k):
-        w = dmin * dmin
-        total = w.sum()
-        if total <= 0:
-            break
-        idx = int(np.searchsorted(np.cumsum(w), rng.random() * total, side="right"))
-        idx = min(idx, m - 1)
-        centres.append(desc[idx])
-        dmin = np.minimum(dmin, hamming_matrix(desc, desc[idx][None])[:, 0])
-    c = np.stack(centres)
-    assign = None
-    for _ in range(max(1, iterations)):
-        new = np.argmin(hamming_matrix(desc, c), axis=1)
-        if assign is not None and np.array_equal(new, assign):
-            break
-        assign = new
-        for j in range(len(c)):
-            members = desc[assign == j]
-            if len(members):
-                c[j] = _majority(members)
-    assign = np.argmin(hamming_matrix(desc, c), axis=1)
-    return [np.nonzero(assign == j)[0] for j in range(len(c)) if np.any(assign == j)]
+def _info_json(info: Optional[dict]) -> str:
+    return json.dumps(dict(info or {}), sort_keys=True)
 
 
 class Vocabulary:
@@ -117,50 +99,51 @@ class Vocabulary:
     Attributes: ``k`` (branching), ``levels`` (depth), ``centroids`` (num_nodes, 32) uint8
     (row 0, the root, is unused), ``children`` (num_nodes, k) int32 (−1: none), ``node_word``
     (num_nodes,) int32 (−1 for inner nodes), ``idf`` (num_words,) float64, ``info`` (a dict
-    saying how it was trained).
+    saying how it was trained). The tree is in breadth-first order with each node's children
+    consecutive and the leaves numbered in node order (the layout `train` writes); the
+    constructor checks it (``ValueError``).
     """
 
     def __init__(self, k: int, levels: int, centroids: np.ndarray, children: np.ndarray,
                  node_word: np.ndarray, idf: np.ndarray, info: Optional[dict] = None):
-        self.k = int(k)
-        self.levels = int(levels)
-        self.centroids = np.ascontiguousarray(centroids, dtype=np.uint8)
-        self.children = np.ascontiguousarray(children, dtype=np.int32)
-        self.node_word = np.ascontiguousarray(node_word, dtype=np.int32)
-        self.idf = np.ascontiguousarray(idf, dtype=np.float64)
-        self.info = dict(info or {})
-        self._validate()
+        k = check_int(k, "k")
+        levels = check_int(levels, "levels")
+        centroids = np.ascontiguousarray(centroids, dtype=np.uint8)
+        children = np.ascontiguousarray(children, dtype=np.int32)
+        node_word = np.ascontiguousarray(node_word, dtype=np.int32)
+        idf = np.ascontiguousarray(idf, dtype=np.float64)
+        if centroids.ndim != 2 or centroids.shape[1] != DESCRIPTOR_BYTES or centroids.shape[0] < 2:
+            raise ValueError(f"centroids must have shape (num_nodes >= 2, 32), got {centroids.shape}")
+        if children.shape != (centroids.shape[0], k):
+            raise ValueError(f"children must have shape ({centroids.shape[0]}, {k}), got {children.shape}")
+        if node_word.ndim != 1 or idf.ndim != 1:
+            raise ValueError("node_word and idf must be 1-D")
+        core = _core.BowVocabulary.from_arrays(k, levels, centroids, children.reshape(-1), node_word, idf,
+                                               _info_json(info))
+        self._set(core, centroids, children, node_word, idf, dict(info or {}))
+
+    @classmethod
+    def _from_core(cls, core, info: Optional[dict] = None) -> "Vocabulary":
+        self = cls.__new__(cls)
+        if info is None:
+            text = core.info
+            info = json.loads(text) if text else {}
+            if not isinstance(info, dict):
+                raise ValueError("info must be a JSON object")
+        self._set(core, core.centroids(), core.children(), core.node_word(), core.idf(), info)
+        return self
+
+    def _set(self, core, centroids, children, node_word, idf, info) -> None:
+        self._core = core
+        self.k = int(core.k)
+        self.levels = int(core.levels)
+        self.centroids, self.children, self.node_word, self.idf = centroids, children, node_word, idf
+        self.info = info
         words = np.nonzero(self.node_word >= 0)[0]
         self.word_node = np.empty(len(self.idf), np.int32)
         self.word_node[self.node_word[words]] = words
-        self._padded = np.concatenate([self.centroids, np.zeros((1, DESCRIPTOR_BYTES), np.uint8)])
         for a in (self.centroids, self.children, self.node_word, self.idf, self.word_node):
             a.setflags(write=False)
-
-    def _validate(self) -> None:
-        n = self.centroids.shape[0]
-        if self.k < 2 or self.levels < 1:
-            raise ValueError(f"vocabulary needs k >= 2 and levels >= 1, got k={self.k}, levels={self.levels}")
-        if self.centroids.ndim != 2 or self.centroids.shape[1] != DESCRIPTOR_BYTES or n < 2:
-            raise ValueError(f"centroids must have shape (num_nodes >= 2, 32), got {self.centroids.shape}")
-        if self.children.shape != (n, self.k) or self.node_word.shape != (n,):
-            raise ValueError("children / node_word do not match the number of nodes")
-        ch = self.children
-        if ch.min() < -1 or ch.max() >= n:
-            raise ValueError("children index out of range")
-        rows = np.arange(n)[:, None]
-        if np.any((ch >= 0) & (ch <= rows)):
-            raise ValueError("children must have larger indices than their parent (a tree in BFS order)")
-        valid = ch[ch >= 0]
-        if len(np.unique(valid)) != len(valid) or len(valid) != n - 1:
-            raise ValueError("every node except the root must have exactly one parent")
-        leaf = (ch < 0).all(axis=1)
-        nw = self.node_word
-        num_words = int(leaf.sum())
-        if np.any(nw[~leaf] != -1) or not np.array_equal(np.sort(nw[leaf]), np.arange(num_words)):
-            raise ValueError("node_word must number the leaves 0..W-1 and be -1 on inner nodes")
-        if self.idf.shape != (num_words,) or not np.all(np.isfinite(self.idf)) or np.any(self.idf < 0):
-            raise ValueError(f"idf must be {num_words} finite non-negative weights")
 
     # --- properties -----------------------------------------------------------------------
     @property
@@ -185,124 +168,66 @@ class Vocabulary:
     # --- training -----------------------------------------------------------------------------
     @classmethod
     def train(cls, descriptor_sets: Sequence[np.ndarray], k: int = 10, levels: int = 4, *, seed: int = 0,
-              iterations: int = 10, info: Optional[dict] = None) -> "Vocabulary":
+              iterations: int = 10, info: Optional[dict] = None, threads: Optional[int] = None) -> "Vocabulary":
         """Trains a vocabulary from per-image descriptor arrays (each (N_i, 32) uint8).
 
         The tree is grown breadth first; a node with at most ``k`` distinct descriptors gets
         one leaf per distinct descriptor. The IDF weights count the images (documents) in
-        which each word occurs. Deterministic for a given ``seed``.
+        which each word occurs. Runs in Rust, in parallel on ``threads`` threads (default:
+        the rayon pool, ``RAYON_NUM_THREADS``); deterministic for a given ``seed`` whatever
+        the number of threads.
         """
         k = check_int(k, "k", 2)
         levels = check_int(levels, "levels", 1)
         iterations = check_int(iterations, "iterations", 1)
         seed = check_int(seed, "seed", 0)
+        if threads is not None:
+            threads = check_int(threads, "threads", 1)
+        if k > 255:
+            raise ValueError(f"k must be <= 255, got {k}")
         if isinstance(descriptor_sets, np.ndarray) or not isinstance(descriptor_sets, (list, tuple)):
             raise TypeError("descriptor_sets must be a list of (N_i, 32) uint8 arrays, one per image")
         sets = [_check_descriptors(d, f"descriptor_sets[{i}]") for i, d in enumerate(descriptor_sets)]
         sets_nonempty = [d for d in sets if len(d)]
         if len(sets_nonempty) < 2:
             raise ValueError("training needs descriptors from at least 2 images")
-        desc = np.concatenate(sets_nonempty)
-        if len(np.unique(desc, axis=0)) < 2:
-            raise ValueError("training needs at least 2 distinct descriptors")
-        rng = np.random.default_rng([seed, 41])
-        centroids: List[np.ndarray] = [np.zeros(DESCRIPTOR_BYTES, np.uint8)]
-        children: List[List[int]] = [[]]
-        depth = [0]
-        queue: List[Tuple[int, np.ndarray]] = [(0, np.arange(len(desc)))]
-        head = 0
-        while head < len(queue):
-            node, members = queue[head]
-            head += 1
-            if depth[node] >= levels:
-                continue
-            sub = desc[members]
-            uniq, first = np.unique(sub, axis=0, return_index=True)
-            if len(uniq) <= 1:
-                continue
-            if len(uniq) <= k:
-                inverse = np.unique(sub, axis=0, return_inverse=True)[1].reshape(-1)
-                groups = [np.nonzero(inverse == j)[0] for j in range(len(uniq))]
-                cents = [uniq[j] for j in range(len(uniq))]
-                leaf_only = True
-            else:
-                groups = _kmajority(sub, k, rng, iterations)
-                cents = [_majority(sub[g]) for g in groups]
-                leaf_only = False
-            for g, c in zip(groups, cents):
-                child = len(centroids)
-                centroids.append(c)
-                children.append([])
-                depth.append(depth[node] + 1)
-                children[node].append(child)
-                if not leaf_only:
-                    queue.append((child, members[g]))
-        n = len(centroids)
-        ch = -np.ones((n, k), np.int32)
-        for i, c in enumerate(children):
-            ch[i, :len(c)] = c
-        leaf = (ch < 0).all(axis=1)
-        node_word = -np.ones(n, np.int32)
-        node_word[leaf] = np.arange(int(leaf.sum()), dtype=np.int32)
-        num_words = int(leaf.sum())
-        provisional = cls(k, levels, np.stack(centroids), ch, node_word, np.zeros(num_words), info)
-        docs = np.zeros(num_words, np.int64)
-        for d in sets_nonempty:
-            docs[np.unique(provisional.words_of(d))] += 1
-        with np.errstate(divide="ignore"):
-            idf = np.where(docs > 0, np.log(len(sets_nonempty) / np.maximum(docs, 1)), 0.0)
+        desc = np.ascontiguousarray(np.concatenate(sets_nonempty))
+        offsets = np.concatenate([[0], np.cumsum([len(d) for d in sets_nonempty])]).astype(np.int64)
         meta = dict(info or {})
         meta.update({"training_images": len(sets_nonempty), "training_descriptors": int(len(desc)),
                      "seed": seed, "iterations": iterations})
-        return cls(k, levels, provisional.centroids, ch, node_word, idf, meta)
+        try:
+            core = _core.BowVocabulary.train(desc, offsets, k, levels, seed, iterations, _info_json(meta), threads)
+        except ValueError as exc:
+            if "distinct" in str(exc):
+                raise ValueError("training needs at least 2 distinct descriptors") from exc
+            raise
+        return cls._from_core(core, meta)
 
     # --- transform ------------------------------------------------------------------------------
     def words_of(self, descriptors: np.ndarray) -> np.ndarray:
         """Word id (N,) int32 of each descriptor: descend the tree to the closest child."""
-        d = _check_descriptors(descriptors)
-        cur = np.zeros(len(d), np.int64)
-        active = np.arange(len(d))
-        pad = self.num_nodes  # the zero row of _padded
-        for _ in range(self.levels + 1):
-            if not len(active):
-                break
-            ch = self.children[cur[active]]
-            inner = ch[:, 0] >= 0
-            active, ch = active[inner], ch[inner]
-            if not len(active):
-                break
-            cand = np.where(ch >= 0, ch, pad)
-            dist = np.bitwise_count(np.bitwise_xor(
-                d[active].view(np.uint64)[:, None, :], self._padded[cand].view(np.uint64)
-            )).sum(axis=-1, dtype=np.int32)
-            dist[ch < 0] = _BIG
-            cur[active] = ch[np.arange(len(active)), np.argmin(dist, axis=1)]
-        return self.node_word[cur]
+        return self._core.words_of(_check_descriptors(descriptors))
 
     def transform(self, descriptors: np.ndarray) -> BowVector:
         """The L1-normalised TF-IDF `BowVector` of one image's descriptors."""
-        d = _check_descriptors(descriptors)
-        if len(d) == 0:
-            return BowVector(np.zeros(0, np.int32), np.zeros(0))
-        words, counts = np.unique(self.words_of(d), return_counts=True)
-        w = counts / len(d) * self.idf[words]
-        keep = w > 0
-        words, w = words[keep].astype(np.int32), w[keep]
-        total = w.sum()
-        if total <= 0:
-            return BowVector(np.zeros(0, np.int32), np.zeros(0))
-        return BowVector(words, w / total)
+        words, weights = self._core.transform(_check_descriptors(descriptors))
+        return BowVector(words, weights)
 
     def score(self, a: BowVector, b: BowVector) -> float:
         return a.score(b)
 
     # --- files -------------------------------------------------------------------------------------
     def save(self, path: Union[str, os.PathLike]) -> Path:
-        """Writes a compressed ``.npz`` (no pickled objects)."""
+        """Writes the compact binary ``.bin`` format (Rust), or a compressed ``.npz`` (no
+        pickled objects) when the path ends in ``.npz``."""
         p = Path(path)
-        if p.suffix != ".npz":
-            raise ValueError(f"path must end in .npz, got {str(p)!r}")
+        if p.suffix not in (".bin", ".npz"):
+            raise ValueError(f"path must end in .bin or .npz, got {str(p)!r}")
         p.parent.mkdir(parents=True, exist_ok=True)
+        if p.suffix == ".bin":
+            self._core.save(p)
+            return p
         np.savez_compressed(
             p, format=np.array(FORMAT), version=np.array(FORMAT_VERSION, np.int64),
             k=np.array(self.k, np.int64), levels=np.array(self.levels, np.int64),
@@ -313,11 +238,24 @@ class Vocabulary:
 
     @classmethod
     def load(cls, path: Union[str, os.PathLike]) -> "Vocabulary":
-        """Reads a file written by `save`; a missing file raises ``FileNotFoundError``, a
-        corrupt or foreign one ``ValueError`` naming the path."""
+        """Reads a file written by `save` (``.bin``, recognised by its magic bytes, or
+        ``.npz``); a missing file raises ``FileNotFoundError``, a corrupt, truncated or
+        foreign one ``ValueError`` naming the path."""
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"no such vocabulary file: {str(p)!r}")
+        with open(p, "rb") as f:
+            head = f.read(len(BIN_MAGIC))
+        if head == BIN_MAGIC or p.suffix != ".npz":
+            core = _core.BowVocabulary.load(p)  # ValueError naming the file
+            try:
+                return cls._from_core(core)
+            except ValueError as exc:  # json.JSONDecodeError is a ValueError
+                raise ValueError(f"{str(p)!r} is not a valid vocabulary file: bad info: {exc}") from exc
+        return cls._load_npz(p)
+
+    @classmethod
+    def _load_npz(cls, p: Path) -> "Vocabulary":
         try:
             with np.load(p, allow_pickle=False) as z:
                 names = set(z.files)
@@ -335,7 +273,7 @@ class Vocabulary:
             info = json.loads(str(arrays["info"]))
             return cls(int(arrays["k"]), int(arrays["levels"]), arrays["centroids"], arrays["children"],
                        arrays["node_word"], arrays["idf"], info)
-        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+        except (ValueError, TypeError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
             if isinstance(exc, FileNotFoundError):
                 raise
             raise ValueError(f"{str(p)!r} is not a valid vocabulary file: {exc}") from exc
@@ -364,20 +302,19 @@ class QueryResult:
 
 
 class BowDatabase:
-    """An inverted file over `BowVector`s. Entries are identified by a unique integer
-    ``key`` (the keyframe index) and carry a timestamp."""
+    """An inverted file over `BowVector`s (in Rust: `mambavo._core.BowInvertedFile`).
+    Entries are identified by a unique integer ``key`` (the keyframe index) and carry a
+    timestamp."""
 
     def __init__(self, vocabulary: Vocabulary):
         if not isinstance(vocabulary, Vocabulary):
             raise TypeError(f"vocabulary must be a Vocabulary, got {type(vocabulary).__name__}")
         self.vocabulary = vocabulary
-        self._inv_entries: Dict[int, List[int]] = {}
-        self._inv_weights: Dict[int, List[float]] = {}
+        self._inv = _core.BowInvertedFile(vocabulary.num_words)
         self.keys: List[int] = []
         self.timestamps: List[float] = []
         self.vectors: List[BowVector] = []
         self._slot: Dict[int, int] = {}
-        self._arrays: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}  # per-word array cache
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -395,55 +332,34 @@ class BowDatabase:
             raise TypeError(f"bow must be a BowVector, got {type(bow).__name__}")
         if key in self._slot:
             raise ValueError(f"key {key} is already in the database")
-        slot = len(self.keys)
-        self._slot[key] = slot
+        self._inv.add(key, timestamp, *bow.arrays())
+        self._slot[key] = len(self.keys)
         self.keys.append(key)
         self.timestamps.append(timestamp)
         self.vectors.append(bow)
-        for w, v in zip(bow.words.tolist(), bow.weights.tolist()):
-            self._inv_entries.setdefault(w, []).append(slot)
-            self._inv_weights.setdefault(w, []).append(v)
 
     def scores(self, bow: BowVector) -> np.ndarray:
         """L1 scores (len(self),) of ``bow`` against every entry, by the inverted file."""
         if not isinstance(bow, BowVector):
             raise TypeError(f"bow must be a BowVector, got {type(bow).__name__}")
-        ids, ws, qs = [], [], []
-        for w, qv in zip(bow.words.tolist(), bow.weights.tolist()):
-            e = self._inv_entries.get(w)
-            if e:
-                cached = self._arrays.get(w)
-                if cached is None or len(cached[0]) != len(e):
-                    cached = (np.asarray(e, np.int64), np.asarray(self._inv_weights[w]))
-                    self._arrays[w] = cached
-                ids.append(cached[0])
-                ws.append(cached[1])
-                qs.append(np.full(len(e), qv))
-        if not ids:
-            return np.zeros(len(self))
-        mins = np.minimum(np.concatenate(ws), np.concatenate(qs))
-        return np.bincount(np.concatenate(ids), weights=mins, minlength=len(self))
+        return self._inv.scores(*bow.arrays())
 
     def query(self, bow: BowVector, *, max_results: Optional[int] = None, min_score: float = 0.0,
               max_key: Optional[int] = None, max_timestamp: Optional[float] = None) -> List[QueryResult]:
         """Entries sorted by decreasing score (ties: smaller key first), keeping only those
-        with ``key <= max_key`` and ``timestamp <= max_timestamp`` when given."""
+        with ``key <= max_key`` and ``timestamp <= max_timestamp`` when given, and a score
+        ``>= min_score`` (``> 0`` when ``min_score <= 0``)."""
+        if not isinstance(bow, BowVector):
+            raise TypeError(f"bow must be a BowVector, got {type(bow).__name__}")
         min_score = check_real(min_score, "min_score")
         if max_results is not None:
             max_results = check_int(max_results, "max_results", 1)
-        s = self.scores(bow)
-        keys = np.asarray(self.keys, np.int64)
-        ts = np.asarray(self.timestamps, np.float64)
-        ok = s > max(min_score, 0.0) if min_score <= 0 else s >= min_score
         if max_key is not None:
-            ok &= keys <= check_int(max_key, "max_key")
+            max_key = check_int(max_key, "max_key")
         if max_timestamp is not None:
-            ok &= ts <= check_real(max_timestamp, "max_timestamp")
-        idx = np.nonzero(ok)[0]
-        idx = idx[np.lexsort((keys[idx], -s[idx]))]
-        if max_results is not None:
-            idx = idx[:max_results]
-        return [QueryResult(int(keys[i]), float(ts[i]), float(s[i])) for i in idx]
+            max_timestamp = check_real(max_timestamp, "max_timestamp")
+        keys, ts, s = self._inv.query(*bow.arrays(), max_results, min_score, max_key, max_timestamp)
+        return [QueryResult(k, t, v) for k, t, v in zip(keys.tolist(), ts.tolist(), s.tolist())]
 
 
 # --- loop detection ---------------------------------------------------------------------------------
@@ -471,6 +387,19 @@ class DetectionResult:
     accepted: Tuple[LoopCandidate, ...] = field(default_factory=tuple)
 
 
+def _check_covisible(covisible) -> frozenset:
+    """The covisible keys as a set of ints (empty for None); TypeError / ValueError naming
+    ``covisible``."""
+    if covisible is None:
+        return frozenset()
+    if isinstance(covisible, (str, bytes)) or not isinstance(covisible, (collections.abc.Iterable, np.ndarray)):
+        raise TypeError(f"covisible must be an iterable of keyframe indices, got {type(covisible).__name__}")
+    arr = np.asarray(list(covisible) if not isinstance(covisible, np.ndarray) else covisible)
+    if arr.size and (arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"covisible must hold integer keyframe indices, got {arr.dtype} of shape {arr.shape}")
+    return frozenset(int(c) for c in arr.tolist())
+
+
 class LoopDetector:
     """Place recognition over a stream of keyframes (DBoW2 / ORB-SLAM candidate selection).
 
@@ -483,9 +412,12 @@ class LoopDetector:
         min_normalized_score: score / reference score a candidate needs (DBoW2's α).
         min_reference_score: below this reference score the query is skipped (the previous
             keyframe is too unlike the current one to normalise by).
-        reference_keyframes: the reference score is the best score against this many of the
-            previous keyframes (ORB-SLAM's covisible neighbours, here by recency), unless
-            `detect` is given ``covisible`` keys.
+        reference_keyframes: without covisibility, the reference score is the best score
+            against this many of the previous keyframes (covisible neighbours by recency).
+            When `detect` is given ``covisible`` keys (keyframes that share map points with
+            the query, ORB-SLAM's covisibility), the reference is the best score against
+            those of them that are in the database, and they are never candidates; when
+            none of them is in the database it falls back to the previous keyframes.
         consistency: consecutive queries whose candidates must agree before one is accepted.
         consistency_window: candidates of consecutive queries agree when their keys differ by
             at most this much.
@@ -522,16 +454,17 @@ class LoopDetector:
         db = self.database
         if db.keys and key <= db.keys[-1]:
             raise ValueError(f"key must increase: got {key} after {db.keys[-1]}")
-        if covisible is None:
+        covis = _check_covisible(covisible)
+        ref_keys = [c for c in covis if c in db and c != key]
+        if not ref_keys:
             ref_keys = db.keys[-self.reference_keyframes:]
-        else:
-            ref_keys = [check_int(c, "covisible") for c in covisible if c in db]
         ref = max((bow.score(db.vector(c)) for c in ref_keys), default=float("nan"))
         result = DetectionResult(key, ref)
         if np.isfinite(ref) and ref >= self.min_reference_score:
             hits = db.query(bow, min_score=self.min_score, max_key=key - self.min_keyframe_gap,
                             max_timestamp=timestamp - self.min_time_gap if self.min_time_gap > 0 else None)
-            hits = [h for h in hits if h.score / ref >= self.min_normalized_score][: self.max_candidates]
+            hits = [h for h in hits if h.score / ref >= self.min_normalized_score and h.key not in covis]
+            hits = hits[: self.max_candidates]
             cands, groups = [], []
             for h in hits:
                 prev = [c for k_, c in self._groups if abs(k_ - h.key) <= self.consistency_window]
