@@ -165,3 +165,36 @@ fn invalid_problems_are_rejected() {
     p.intrinsics[2].fx = -1.0;
     assert!(ba::solve(&p, &Options::default()).unwrap_err().to_string().contains("intrinsics"));
 }
+
+#[test]
+fn parallel_and_serial_passes_agree_bitwise() {
+    // Both problems are above `schur::PARALLEL_MIN_EDGES`, so 3 threads take the parallel
+    // path and 1 thread the serial one; the chunking (and so every sum) is the same.
+    let (_, window22) = synthetic::window(22, 96, 2, 1.0, 0.0, 9);
+    let (_, global_start) = global(100, 6000, 10);
+    for (problem, solver) in [(&window22, LinearSolver::Dense), (&global_start, LinearSolver::Sparse)] {
+        assert!(problem.edges.len() >= ba::schur::PARALLEL_MIN_EDGES);
+        let opts = Options { linear_solver: solver, max_iterations: 4, ..Default::default() };
+        let run = |threads| {
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| ba::solve(problem, &opts).unwrap())
+        };
+        let (a, b) = (run(1), run(3));
+        assert_eq!(a.iterations, b.iterations);
+        assert_eq!(a.final_cost.to_bits(), b.final_cost.to_bits());
+        for (p, q) in a.poses.iter().zip(&b.poses) {
+            assert_eq!(p.t, q.t);
+            assert_eq!(p.matrix(), q.matrix());
+        }
+        assert_eq!(a.residuals, b.residuals);
+    }
+}
+
+#[test]
+fn nielsen_damping_converges_to_the_same_cost() {
+    let scene = window(10, 40, 2, 1.0, 0.0, 2);
+    let opts = Options::default();
+    let m = ba::solve_with(&scene.start, &opts, ba::Damping::Marquardt).unwrap();
+    let n = ba::solve_with(&scene.start, &opts, ba::Damping::Nielsen).unwrap();
+    assert_eq!(n.status, Status::Converged);
+    assert!((m.final_cost - n.final_cost).abs() <= 1e-8 * m.final_cost, "{} vs {}", m.final_cost, n.final_cost);
+}

@@ -1,4 +1,6 @@
-//! Residuals, masks, robust weights and analytic Jacobians of every edge (rayon, per edge).
+//! Per-edge residuals, masks, robust weights and analytic Jacobians (`linearize_edge`): the
+//! reference form, used to export the Jacobians at the final state. The solver itself uses
+//! the fused per-point pass in `schur::Linearization`, which follows the same masking rules.
 
 use super::problem::{Edge, Options, Points, Problem};
 use super::schur::Structure;

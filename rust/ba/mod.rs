@@ -9,13 +9,13 @@ pub mod synthetic;
 
 pub use problem::{Edge, EdgeJacobians, LinearSolver, Options, Points, Problem, Solution, Status};
 
+use crate::camera::RelativePose;
 use crate::error::{Error, Result};
 use crate::lie::SE3;
-use linear::ReducedSolver;
-use crate::camera::RelativePose;
-use linearize::{linearize_into, total_cost, EdgeLin};
-use nalgebra::{Vector3, Vector6};
-use schur::{assemble_poses, back_substitute, point_systems, reduce_blocks, reduce_dense, Structure};
+use linear::{use_dense, SparseSystem};
+use linearize::EdgeLin;
+use nalgebra::{SVector, Vector3, Vector6};
+use schur::{model_terms, Context, DenseStep, Linearization, SparseStep, Structure};
 
 /// Absolute damping added to every diagonal entry: keeps S positive definite for poses and
 /// points without active edges (their update is then exactly zero).
@@ -23,16 +23,35 @@ const ABSOLUTE_DAMPING: f64 = 1e-9;
 const MAX_LAMBDA: f64 = 1e12;
 const MIN_LAMBDA: f64 = 1e-12;
 
+/// How λ (relative to the Hessian diagonal) changes after each step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Damping {
+    /// λ ← λ/3 on an accepted step, λ ← max(10 λ, 1e-6) on a rejected one.
+    Marquardt,
+    /// Nielsen's gain-ratio rule: with ρ = actual / predicted decrease,
+    /// λ ← λ·max(1/3, 1 − (2ρ − 1)³) and ν ← 2 on acceptance; λ ← max(ν λ, 1e-6) and
+    /// ν ← 2ν on rejection.
+    Nielsen,
+}
+
+/// The damping rule `solve` uses (see `benches/results/compare_ba.md` for the comparison).
+pub const DEFAULT_DAMPING: Damping = Damping::Marquardt;
+
 /// Solves the problem; `Err` only for invalid input. Degenerate geometry gives a status.
 pub fn solve(problem: &Problem, opts: &Options) -> Result<Solution> {
+    solve_with(problem, opts, DEFAULT_DAMPING)
+}
+
+/// `solve` with an explicit damping rule.
+pub fn solve_with(problem: &Problem, opts: &Options, damping: Damping) -> Result<Solution> {
     problem.validate()?;
     if opts.max_iterations > 10_000 {
         return Err(Error::invalid("max_iterations", "at most 10000"));
     }
     // One hop into the rayon pool for the whole solve, instead of one per parallel step.
     rayon::scope(|_| match problem.points {
-        Points::InverseDepth { .. } => run::<1>(problem, opts),
-        Points::World(_) => run::<3>(problem, opts),
+        Points::InverseDepth { .. } => run::<1>(problem, opts, damping),
+        Points::World(_) => run::<3>(problem, opts, damping),
     })
 }
 
@@ -50,116 +69,167 @@ fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
         .collect()
 }
 
-fn apply_update<const D: usize>(
-    poses: &[SE3],
-    points: &Points,
-    n_fixed: usize,
-    dpose: &[f64],
-    dpoint: &[nalgebra::SVector<f64, D>],
-) -> (Vec<SE3>, Points) {
-    let mut new_poses = poses.to_vec();
-    for (s, pose) in new_poses.iter_mut().skip(n_fixed).enumerate() {
-        let d = Vector6::from_column_slice(&dpose[6 * s..6 * s + 6]);
-        *pose = SE3::exp(&d).compose(pose);
-    }
-    let new_points = match points {
-        Points::InverseDepth { host, pixel, inverse_depth } => Points::InverseDepth {
-            host: host.clone(),
-            pixel: pixel.clone(),
-            inverse_depth: inverse_depth.iter().zip(dpoint).map(|(z, d)| z + d[0]).collect(),
-        },
-        Points::World(x) => Points::World(
-            x.iter().zip(dpoint).map(|(p, d)| p + Vector3::new(d[0], d[1], d[2])).collect(),
-        ),
-    };
-    (new_poses, new_points)
+enum Reduced<const D: usize> {
+    Dense(Box<DenseStep<D>>),
+    Sparse(Box<(SparseStep<D>, SparseSystem)>),
 }
 
-fn run<const D: usize>(problem: &Problem, opts: &Options) -> Result<Solution> {
+struct Lambda {
+    lambda: f64,
+    nu: f64,
+    rule: Damping,
+}
+
+impl Lambda {
+    /// Returns false when λ ran past its limit.
+    fn reject(&mut self) -> bool {
+        match self.rule {
+            Damping::Marquardt => self.lambda = (self.lambda * 10.0).max(1e-6),
+            Damping::Nielsen => {
+                self.lambda = (self.lambda * self.nu).max(1e-6);
+                self.nu *= 2.0;
+            }
+        }
+        self.lambda <= MAX_LAMBDA
+    }
+
+    fn accept(&mut self, gain_ratio: f64) {
+        let factor = match self.rule {
+            Damping::Marquardt => 1.0 / 3.0,
+            Damping::Nielsen => {
+                self.nu = 2.0;
+                if gain_ratio.is_finite() {
+                    (1.0 - (2.0 * gain_ratio - 1.0).powi(3)).max(1.0 / 3.0)
+                } else {
+                    1.0 / 3.0
+                }
+            }
+        };
+        self.lambda = (self.lambda * factor).max(MIN_LAMBDA);
+    }
+}
+
+fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> Result<Solution> {
     let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem));
+    let (host, pixel, mut x): (&[usize], &[nalgebra::Vector2<f64>], Vec<SVector<f64, D>>) = match &problem.points {
+        Points::InverseDepth { host, pixel, inverse_depth } => {
+            (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
+        }
+        Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
+    };
+    let ctx = Context { st: &st, problem, opts, host, pixel };
     let mut poses = problem.poses.clone();
-    let mut points = problem.points.clone();
-    let mut lins = Vec::with_capacity(problem.edges.len());
-    let mut rel = linearize_into(&mut lins, &poses, problem, &points, &st, opts);
-    let mut cand_lins = Vec::with_capacity(lins.len());
-    let initial_cost = total_cost(&lins);
+    let mut lin = Linearization::<D>::new(&st);
+    lin.compute(&ctx, &poses, &x);
+    let initial_cost = lin.cost;
     let mut cost = initial_cost;
-    let mut lambda = opts.initial_lambda.max(0.0);
+    let mut lambda = Lambda { lambda: opts.initial_lambda.max(0.0), nu: 2.0, rule: damping };
     let mut iterations = 0;
     let mut status = Status::MaxIterations;
 
-    let nothing_to_do = !lins.iter().any(|l| l.active) || (st.n_free == 0 && problem.points.is_empty());
-    let mut solver = if nothing_to_do {
-        None
-    } else {
-        Some(ReducedSolver::new(&st, opts.linear_solver).ok_or_else(|| {
-            Error::Numerical("symbolic factorisation of the reduced camera system failed".into())
-        })?)
-    };
-    if nothing_to_do {
+    let nothing_to_do = lin.n_active == 0 || (st.n_free == 0 && problem.points.is_empty());
+    let mut reduced = if nothing_to_do {
         status = Status::Degenerate;
-    }
+        None
+    } else if use_dense(&st, opts.linear_solver) {
+        Some(Reduced::Dense(Box::new(DenseStep::<D>::new(&st))))
+    } else {
+        let sys = SparseSystem::new(&st).ok_or_else(|| {
+            Error::Numerical("symbolic factorisation of the reduced camera system failed".into())
+        })?;
+        Some(Reduced::Sparse(Box::new((SparseStep::<D>::new(&st), sys))))
+    };
+    let mut cand = reduced.as_ref().map(|_| (Linearization::<D>::new(&st), poses.clone(), x.clone()));
+    let mut dpose = vec![0.0; 6 * st.n_free];
+    let mut dpoint = vec![SVector::<f64, D>::zeros(); x.len()];
 
-    while let Some(solver) = solver.as_mut() {
+    while let (Some(red), Some((cand_lin, cand_poses, cand_x))) = (reduced.as_mut(), cand.as_mut()) {
         if iterations >= opts.max_iterations {
             break;
         }
         iterations += 1;
-        let pts = point_systems::<D>(&st, &lins, &rel, lambda, ABSOLUTE_DAMPING);
-        let pose_system = assemble_poses(&st, &lins, &rel);
-        let solved = match solver {
-            ReducedSolver::Dense => {
-                let (s, v) = reduce_dense::<D>(&st, pose_system, &pts, lambda, ABSOLUTE_DAMPING);
-                ReducedSolver::solve_dense(s, &v)
-            }
-            ReducedSolver::Sparse(_) => {
-                let red = reduce_blocks::<D>(&st, pose_system, &pts, lambda, ABSOLUTE_DAMPING);
-                solver.solve_blocks(&st, &red)
+        let solved = match red {
+            Reduced::Dense(d) => d.solve(&st, &lin, lambda.lambda, ABSOLUTE_DAMPING, &mut dpose),
+            Reduced::Sparse(b) => {
+                let (step, sys) = &mut **b;
+                step.reduce(&st, &lin, lambda.lambda, ABSOLUTE_DAMPING);
+                sys.solve(&step.columns, &step.rhs, &mut dpose)
             }
         };
-        let Some(dpose) = solved else {
-            lambda = (lambda * 10.0).max(1e-6);
-            if lambda > MAX_LAMBDA {
+        if solved.is_none() {
+            if !lambda.reject() {
                 status = Status::NoProgress;
                 break;
             }
             continue;
-        };
-        let dpoint = back_substitute::<D>(&st, &pts, &dpose);
+        }
+        match red {
+            Reduced::Dense(d) => d.back_substitute(&st, &lin, &dpose, &mut dpoint),
+            Reduced::Sparse(b) => b.0.back_substitute(&st, &lin, &dpose, &mut dpoint),
+        }
         let step2: f64 = dpose.iter().map(|v| v * v).sum::<f64>()
             + dpoint.iter().map(|d| d.norm_squared()).sum::<f64>();
-        let (cand_poses, cand_points) = apply_update::<D>(&poses, &points, problem.n_fixed, &dpose, &dpoint);
-        let cand_rel = linearize_into(&mut cand_lins, &cand_poses, problem, &cand_points, &st, opts);
-        let new_cost = total_cost(&cand_lins);
+        for (s, (cp, p)) in cand_poses.iter_mut().zip(&poses).enumerate().skip(problem.n_fixed) {
+            let s = s - problem.n_fixed;
+            *cp = SE3::exp(&Vector6::from_column_slice(&dpose[6 * s..6 * s + 6])).compose(p);
+        }
+        for ((c, p), d) in cand_x.iter_mut().zip(&x).zip(&dpoint) {
+            *c = p + d;
+        }
+        cand_lin.compute(&ctx, cand_poses, cand_x);
+        let new_cost = cand_lin.cost;
         if new_cost.is_finite() && new_cost <= cost {
             let decrease = cost - new_cost;
-            poses = cand_poses;
-            points = cand_points;
-            std::mem::swap(&mut lins, &mut cand_lins);
-            rel = cand_rel;
-            lambda = (lambda / 3.0).max(MIN_LAMBDA);
+            let gain_ratio = if damping == Damping::Nielsen {
+                let (gd, dd) = model_terms(&lin, &st, lambda.lambda, ABSOLUTE_DAMPING, &dpose, &dpoint);
+                let predicted = 0.5 * (dd - gd);
+                if predicted > 0.0 { decrease / predicted } else { f64::NAN }
+            } else {
+                f64::NAN
+            };
+            std::mem::swap(&mut poses, cand_poses);
+            std::mem::swap(&mut x, cand_x);
+            std::mem::swap(&mut lin, cand_lin);
+            lambda.accept(gain_ratio);
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
             cost = new_cost;
             if converged {
                 status = Status::Converged;
                 break;
             }
-        } else {
-            lambda = (lambda * 10.0).max(1e-6);
-            if lambda > MAX_LAMBDA {
-                status = Status::NoProgress;
-                break;
-            }
+        } else if !lambda.reject() {
+            status = Status::NoProgress;
+            break;
         }
     }
 
-    let jacobians = opts.return_jacobians.then(|| export_jacobians::<D>(&st, &lins, &rel));
+    let points = match &problem.points {
+        Points::InverseDepth { host, pixel, .. } => {
+            Points::InverseDepth { host: host.clone(), pixel: pixel.clone(), inverse_depth: x.iter().map(|v| v[0]).collect() }
+        }
+        Points::World(_) => Points::World(x.iter().map(|v| Vector3::new(v[0], v[1 % D], v[2 % D])).collect()),
+    };
+    let n_edges = problem.edges.len();
+    let mut residuals = vec![nalgebra::Vector2::zeros(); n_edges];
+    let mut active = vec![false; n_edges];
+    let mut robust_weight = vec![0.0; n_edges];
+    for (pe, er) in st.point_edge_refs.iter().enumerate() {
+        let e = er.edge as usize;
+        residuals[e] = lin.residual[pe];
+        active[e] = lin.active[pe];
+        robust_weight[e] = lin.robust[pe];
+    }
+    let jacobians = opts.return_jacobians.then(|| {
+        let lins = linearize::linearize_all(&poses, problem, &points, &st, opts);
+        let rel = linearize::pair_adjoints(&poses, &points, &st);
+        export_jacobians::<D>(&st, &lins, &rel)
+    });
     Ok(Solution {
         poses,
         points,
-        residuals: lins.iter().map(|l| l.residual).collect(),
-        active: lins.iter().map(|l| l.active).collect(),
-        robust_weight: lins.iter().map(|l| l.robust).collect(),
+        residuals,
+        active,
+        robust_weight,
         initial_cost,
         final_cost: cost,
         iterations,

@@ -1,21 +1,40 @@
-//! Schur-complement assembly of the damped normal equations and back-substitution.
+//! Fused linearisation and Schur-complement elimination of the damped normal equations.
 //!
 //! Unknowns: free poses (6 each, left perturbation) and points (D = 1 inverse depth or
 //! D = 3 world point). With `H = [[B, E], [Eᵀ, C]]`, `g = Jᵀ W r`, the points are eliminated:
 //! `S = B − E C⁻¹ Eᵀ`, `v = g_p − E C⁻¹ g_k`, `S δp = −v`, `δk = −C⁻¹ (g_k + Eᵀ δp)`.
 //!
-//! Parallelism is deterministic: per-point work runs in parallel with per-point outputs, and
-//! each column of S is accumulated by one task in a fixed (point, edge) order, so the result is
-//! bitwise independent of the thread count.
+//! One pass per point (`Linearization::compute`) evaluates every edge of the point (residual,
+//! mask, robust weight, analytic Jacobians, kept only in registers) and accumulates the
+//! λ-independent pieces: C_k, g_k, the E blocks of the point, and per (host, target) pair
+//! `A = J_tᵀ W J_t` and `J_tᵀ W r`, from which B and g_p follow. A rejected step then only
+//! redoes the λ-dependent elimination (`DenseStep` / `SparseStep`), not the linearisation.
+//!
+//! Parallelism is deterministic: points are cut into chunks whose size depends only on the
+//! problem, per-point outputs are disjoint, per-pair partial sums are kept per chunk and
+//! reduced in chunk order, and each column of a sparse S is accumulated by one task in a
+//! fixed (point, edge) order. Small problems run the same chunks serially (rayon's overhead
+//! is then larger than the work), so the result is bitwise independent of the thread count.
 
-use super::linearize::EdgeLin;
-use crate::camera::RelativePose;
+use super::problem::{Options, Problem};
+use crate::camera::{pose_jacobian, RelativePose};
+use crate::lie::SE3;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt;
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, Par};
-use nalgebra::{SMatrix, SVector};
+use faer::linalg::matmul::triangular::{self, BlockStructure};
+use faer::{Accum, Conj, MatMut, MatRef, Par};
+use nalgebra::{Matrix2x3, SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
+use std::ops::Range;
 
 pub type Block = SMatrix<f64, 6, 6>;
+
+/// Edges below which the per-point passes run serially.
+pub const PARALLEL_MIN_EDGES: usize = 20_000;
+/// Target number of edges per chunk of points (fixes the summation order).
+const CHUNK_EDGES: usize = 2048;
+const NONE: u32 = u32::MAX;
 
 /// Compressed rows: `items[offsets[i]..offsets[i + 1]]` belong to row i.
 #[derive(Clone, Debug, Default)]
@@ -38,10 +57,23 @@ impl Csr {
     pub fn row(&self, i: usize) -> &[usize] {
         &self.items[self.offsets[i]..self.offsets[i + 1]]
     }
+    pub fn range(&self, i: usize) -> Range<usize> {
+        self.offsets[i]..self.offsets[i + 1]
+    }
     /// Number of rows.
     pub fn rows(&self) -> usize {
         self.offsets.len() - 1
     }
+}
+
+/// One edge as seen from its point: the edge, its pair, and the local indices (within the
+/// point's `point_slots` row) of its target and host slots (`u32::MAX`: fixed pose / none).
+#[derive(Clone, Copy, Debug)]
+pub struct EdgeRef {
+    pub edge: u32,
+    pub pair: u32,
+    pub target_slot: u32,
+    pub host_slot: u32,
 }
 
 /// The fixed structure of a problem: which unknowns each edge and point touch, and the block
@@ -52,18 +84,21 @@ pub struct Structure {
     pub n_fixed: usize,
     /// Edges of each point.
     pub point_edges: Csr,
+    /// `point_edges.items` with their pair and local slots.
+    pub point_edge_refs: Vec<EdgeRef>,
     /// Sorted free pose slots each point touches.
     pub point_slots: Csr,
     /// Points touching each slot.
     pub slot_points: Csr,
-    /// Edges touching each slot.
-    pub slot_edges: Csr,
     /// Row slots (≥ the column) of each column's blocks, sorted.
     pub column_rows: Csr,
     /// Distinct (host, target) pose pairs of the edges, and each edge's pair.
     pub pairs: Vec<(usize, usize)>,
     pub edge_pair: Vec<usize>,
-    pub pair_edges: Csr,
+    /// Fixed chunks of points for the per-point passes.
+    pub chunks: Vec<Range<usize>>,
+    /// Whether the per-point passes run on the rayon pool.
+    pub parallel: bool,
 }
 
 impl Structure {
@@ -77,26 +112,24 @@ impl Structure {
         let slot = |p: usize| p.checked_sub(n_fixed);
         let mut point_edges = vec![Vec::new(); n_points];
         let mut point_slots = vec![Vec::new(); n_points];
-        let mut slot_edges = vec![Vec::new(); n_free];
+        // Each slot is pushed once per point (`seen` remembers the last point that pushed it).
+        let mut seen = vec![usize::MAX; n_free];
         for (i, &(pt, h, t)) in edges.iter().enumerate() {
             point_edges[pt].push(i);
             for pose in [h, t] {
                 if let Some(s) = slot(pose) {
-                    point_slots[pt].push(s);
-                }
-            }
-            if let Some(s) = slot(t) {
-                slot_edges[s].push(i);
-            }
-            if h != t {
-                if let Some(s) = slot(h) {
-                    slot_edges[s].push(i);
+                    if seen[s] != pt {
+                        seen[s] = pt;
+                        point_slots[pt].push(s);
+                    }
                 }
             }
         }
         let mut slot_points = vec![Vec::new(); n_free];
         for (pt, slots) in point_slots.iter_mut().enumerate() {
-            slots.sort_unstable();
+            if !slots.is_sorted() {
+                slots.sort_unstable();
+            }
             slots.dedup();
             for &b in slots.iter() {
                 slot_points[b].push(pt);
@@ -120,33 +153,54 @@ impl Structure {
                 rows
             })
             .collect();
-        let mut pair_index = std::collections::HashMap::new();
+        // Pairs: a dense (host, target) table instead of hashing each edge.
+        let mut pair_of = vec![NONE; n_poses * n_poses];
         let mut pairs = Vec::new();
-        let mut pair_edges: Vec<Vec<usize>> = Vec::new();
-        let edge_pair = edges
+        let edge_pair: Vec<usize> = edges
             .iter()
-            .enumerate()
-            .map(|(i, &(_, h, t))| {
-                let idx = *pair_index.entry((h, t)).or_insert_with(|| {
+            .map(|&(_, h, t)| {
+                let cell = &mut pair_of[h * n_poses + t];
+                if *cell == NONE {
+                    *cell = pairs.len() as u32;
                     pairs.push((h, t));
-                    pair_edges.push(Vec::new());
-                    pairs.len() - 1
-                });
-                pair_edges[idx].push(i);
-                idx
+                }
+                *cell as usize
             })
+            .collect();
+        let point_edges = Csr::from_lists(point_edges);
+        let point_slots = Csr::from_lists(point_slots);
+        let mut point_edge_refs = Vec::with_capacity(edges.len());
+        for k in 0..n_points {
+            let slots = point_slots.row(k);
+            let local = |pose: usize| {
+                slot(pose).map_or(NONE, |s| slots.binary_search(&s).expect("slot of point") as u32)
+            };
+            for &ei in point_edges.row(k) {
+                let (_, h, t) = edges[ei];
+                point_edge_refs.push(EdgeRef {
+                    edge: ei as u32,
+                    pair: edge_pair[ei] as u32,
+                    target_slot: local(t),
+                    host_slot: if h != t { local(h) } else { NONE },
+                });
+            }
+        }
+        let per_chunk = (CHUNK_EDGES * n_points).div_ceil(edges.len().max(1)).max(16);
+        let chunks = (0..n_points.div_ceil(per_chunk))
+            .map(|c| c * per_chunk..((c + 1) * per_chunk).min(n_points))
             .collect();
         Structure {
             n_free,
             n_fixed,
-            point_edges: Csr::from_lists(point_edges),
-            point_slots: Csr::from_lists(point_slots),
+            point_edges,
+            point_edge_refs,
+            point_slots,
             slot_points: Csr::from_lists(slot_points),
-            slot_edges: Csr::from_lists(slot_edges),
             column_rows: Csr::from_lists(column_rows),
             pairs,
             edge_pair,
-            pair_edges: Csr::from_lists(pair_edges),
+            chunks,
+            parallel: edges.len() >= PARALLEL_MIN_EDGES && rayon::current_num_threads() > 1,
         }
     }
 
@@ -155,236 +209,571 @@ impl Structure {
         let rows = self.column_rows.row(b);
         rows.binary_search(&a).expect("block in pattern")
     }
+
+    /// Index of block (a, b), a ≥ b, in the flat block storage (`column_rows` order).
+    pub fn flat_block(&self, a: usize, b: usize) -> usize {
+        self.column_rows.offsets[b] + self.block_index(a, b)
+    }
 }
 
-/// What is kept of each point between assembly and back-substitution.
-#[derive(Clone, Debug)]
-pub struct PointSystem<const D: usize> {
-    /// (C + damping)⁻¹, zero for a point with no active edge.
-    pub c_inv: SMatrix<f64, D, D>,
-    pub g: SVector<f64, D>,
+/// Runs `f` on every item, on the rayon pool when `parallel`. Items own disjoint outputs, so
+/// the result does not depend on the schedule.
+fn for_each<T: Send>(items: Vec<T>, parallel: bool, f: impl Fn(T) + Sync + Send) {
+    if parallel {
+        items.into_par_iter().for_each(f);
+    } else {
+        items.into_iter().for_each(f);
+    }
 }
 
-/// The points' blocks: per point C⁻¹ and g, and the E blocks laid out like
-/// `Structure::point_slots.items` (E_ak for each slot a of point k).
-#[derive(Clone, Debug)]
-pub struct PointBlocks<const D: usize> {
-    pub points: Vec<PointSystem<D>>,
+/// Splits `s` into consecutive pieces ending at `ends` (absolute, increasing).
+fn split_at_ends<T>(mut s: &mut [T], ends: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
+    let mut at = 0;
+    let mut out = Vec::new();
+    for end in ends {
+        let (head, tail) = s.split_at_mut(end - at);
+        out.push(head);
+        s = tail;
+        at = end;
+    }
+    out
+}
+
+/// Huber on the whitened squared norm s: returns (ρ(s), ρ'(s)).
+#[inline]
+fn huber(s: f64, delta: f64) -> (f64, f64) {
+    if delta == f64::INFINITY {
+        return (s, 1.0);
+    }
+    let r = s.sqrt();
+    if r <= delta {
+        (s, 1.0)
+    } else {
+        (2.0 * delta * r - delta * delta, delta / r)
+    }
+}
+
+/// The lower triangle of a symmetric 6×6 block, column by column.
+pub type Packed = [f64; 21];
+
+fn unpack(p: &Packed) -> Block {
+    let mut a = Block::zeros();
+    let mut idx = 0;
+    for c in 0..6 {
+        for r in c..6 {
+            a[(r, c)] = p[idx];
+            a[(c, r)] = p[idx];
+            idx += 1;
+        }
+    }
+    a
+}
+
+/// Per chunk of points: per-pair (A packed, J_tᵀ W r) partial sums, cost, active edges.
+type ChunkSums = (Vec<(Packed, Vector6<f64>)>, f64, usize);
+
+/// The λ-independent pieces of the normal equations at one state, plus the per-edge
+/// residual, mask and robust weight there (in `point_edges` order).
+pub struct Linearization<const D: usize> {
+    pub c: Vec<SMatrix<f64, D, D>>,
+    pub g: Vec<SVector<f64, D>>,
+    /// E blocks of each point, laid out like `Structure::point_slots.items`.
     pub e: Vec<SMatrix<f64, 6, D>>,
+    pub residual: Vec<Vector2<f64>>,
+    pub robust: Vec<f64>,
+    pub active: Vec<bool>,
+    /// Per chunk: per-pair (A, J_tᵀ W r) partial sums, cost and active count.
+    partial: Vec<ChunkSums>,
+    /// B in flat block storage (`column_rows` order, lower triangle) and g_p.
+    pub b: Vec<Block>,
+    pub gp: Vec<f64>,
+    /// Relative poses of the pairs (world points: the camera's own rotation and translation).
+    pub rel: Vec<RelativePose>,
+    pub cost: f64,
+    pub n_active: usize,
 }
 
-impl<const D: usize> PointBlocks<D> {
-    pub fn e_of(&self, st: &Structure, k: usize) -> &[SMatrix<f64, 6, D>] {
-        &self.e[st.point_slots.offsets[k]..st.point_slots.offsets[k + 1]]
+/// What a pass reads besides the state.
+pub struct Context<'a> {
+    pub st: &'a Structure,
+    pub problem: &'a Problem,
+    pub opts: &'a Options,
+    /// Inverse depth: host frame and host pixel of each point (empty for world points).
+    pub host: &'a [usize],
+    pub pixel: &'a [Vector2<f64>],
+}
+
+impl<const D: usize> Linearization<D> {
+    pub fn new(st: &Structure) -> Self {
+        let n_pe = st.point_edges.items.len();
+        let n_pts = st.point_edges.rows();
+        Linearization {
+            c: vec![SMatrix::zeros(); n_pts],
+            g: vec![SVector::zeros(); n_pts],
+            e: vec![SMatrix::zeros(); st.point_slots.items.len()],
+            residual: vec![Vector2::zeros(); n_pe],
+            robust: vec![0.0; n_pe],
+            active: vec![false; n_pe],
+            partial: st.chunks.iter().map(|_| (vec![([0.0; 21], Vector6::zeros()); st.pairs.len()], 0.0, 0)).collect(),
+            b: vec![Block::zeros(); st.column_rows.items.len()],
+            gp: vec![0.0; 6 * st.n_free],
+            rel: vec![RelativePose { rotation: Default::default(), translation: Vector3::zeros(), adjoint: Block::zeros() }; st.pairs.len()],
+            cost: 0.0,
+            n_active: 0,
+        }
+    }
+
+    /// Linearises every edge at (`poses`, `x`) and accumulates the normal equations.
+    pub fn compute(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
+        let st = ctx.st;
+        for (r, &(h, t)) in self.rel.iter_mut().zip(&st.pairs) {
+            if D == 1 {
+                *r = RelativePose::new(&poses[h], &poses[t]);
+            } else {
+                // World points: the adjoint is unused.
+                r.rotation = poses[t].rot.matrix();
+                r.translation = poses[t].t;
+            }
+        }
+        let rel = &self.rel;
+        let ends = || st.chunks.iter().map(|r| r.end);
+        let items: Vec<_> = st
+            .chunks
+            .iter()
+            .cloned()
+            .zip(split_at_ends(&mut self.c, ends()))
+            .zip(split_at_ends(&mut self.g, ends()))
+            .zip(split_at_ends(&mut self.e, ends().map(|k| st.point_slots.offsets[k])))
+            .zip(split_at_ends(&mut self.residual, ends().map(|k| st.point_edges.offsets[k])))
+            .zip(split_at_ends(&mut self.robust, ends().map(|k| st.point_edges.offsets[k])))
+            .zip(split_at_ends(&mut self.active, ends().map(|k| st.point_edges.offsets[k])))
+            .zip(self.partial.iter_mut())
+            .map(|(((((((r, c), g), e), res), rob), act), part)| (r, c, g, e, res, rob, act, part))
+            .collect();
+        for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
+            linearize_chunk::<D>(ctx, x, rel, range, c, g, e, res, rob, act, part);
+        });
+        self.cost = self.partial.iter().map(|p| p.1).sum();
+        self.n_active = self.partial.iter().map(|p| p.2).sum();
+        self.assemble_poses(st);
+    }
+
+    /// B and g_p from the pair sums: with `J_h = −J_t Ad(T_th)` the pair (h, t) contributes
+    /// `B_tt += A`, `B_hh += Adᵀ A Ad`, `B_th −= A Ad`, `g_t += b`, `g_h −= Adᵀ b`.
+    fn assemble_poses(&mut self, st: &Structure) {
+        self.b.fill(Block::zeros());
+        self.gp.fill(0.0);
+        let gp = &mut self.gp;
+        let mut add_g = |slot: usize, v: &Vector6<f64>| {
+            for i in 0..6 {
+                gp[6 * slot + i] += v[i];
+            }
+        };
+        for (p, &(h, t)) in st.pairs.iter().enumerate() {
+            let mut packed = [0.0; 21];
+            let mut g = Vector6::zeros();
+            for part in &self.partial {
+                for (o, v) in packed.iter_mut().zip(&part.0[p].0) {
+                    *o += v;
+                }
+                g += part.0[p].1;
+            }
+            let a = unpack(&packed);
+            if h == t {
+                // World points (one pose per edge); inverse-depth self edges are never active.
+                if let Some(s) = st.slot(t) {
+                    self.b[st.column_rows.offsets[s]] += a;
+                    add_g(s, &g);
+                }
+                continue;
+            }
+            let ad = &self.rel[p].adjoint;
+            let (sh, stt) = (st.slot(h), st.slot(t));
+            if let Some(s) = stt {
+                self.b[st.column_rows.offsets[s]] += a;
+                add_g(s, &g);
+            }
+            if let Some(s) = sh {
+                let atad = ad.transpose() * a;
+                self.b[st.column_rows.offsets[s]] += atad * ad;
+                add_g(s, &-(ad.transpose() * g));
+            }
+            if let (Some(sh), Some(stt)) = (sh, stt) {
+                let cross = -(a * ad); // rows of t, columns of h
+                if stt > sh {
+                    self.b[st.flat_block(stt, sh)] += cross;
+                } else {
+                    self.b[st.flat_block(sh, stt)] += cross.transpose();
+                }
+            }
+        }
     }
 }
 
-fn point_jacobian<const D: usize>(lin: &EdgeLin) -> SMatrix<f64, 2, D> {
-    // d_point is stored row-major 2×D.
-    SMatrix::<f64, 2, D>::from_fn(|r, c| lin.d_point[r * D + c])
-}
-
-/// Per-point blocks (parallel over points). The host block of an inverse-depth edge uses
-/// `J_h = −J_t Ad`, so `E_hk −= Adᵀ (J_tᵀ W J_p)`.
-pub fn point_systems<const D: usize>(
-    st: &Structure,
-    lins: &[EdgeLin],
+/// The fused per-point pass over one chunk of points.
+#[allow(clippy::too_many_arguments)]
+fn linearize_chunk<const D: usize>(
+    ctx: &Context,
+    x: &[SVector<f64, D>],
     rel: &[RelativePose],
-    lambda: f64,
-    abs_damping: f64,
-) -> PointBlocks<D> {
-    let mut e = vec![SMatrix::<f64, 6, D>::zeros(); st.point_slots.items.len()];
-    let mut chunks: Vec<&mut [SMatrix<f64, 6, D>]> = Vec::with_capacity(st.point_slots.rows());
-    let mut rest = e.as_mut_slice();
-    for k in 0..st.point_slots.rows() {
-        let (head, tail) = rest.split_at_mut(st.point_slots.row(k).len());
-        chunks.push(head);
-        rest = tail;
+    range: Range<usize>,
+    c_out: &mut [SMatrix<f64, D, D>],
+    g_out: &mut [SVector<f64, D>],
+    e_out: &mut [SMatrix<f64, 6, D>],
+    res_out: &mut [Vector2<f64>],
+    rob_out: &mut [f64],
+    act_out: &mut [bool],
+    part: &mut ChunkSums,
+) {
+    let (st, problem, opts) = (ctx.st, ctx.problem, ctx.opts);
+    let (pairs, cost, n_active) = part;
+    pairs.fill(([0.0; 21], Vector6::zeros()));
+    *cost = 0.0;
+    *n_active = 0;
+    let slot0 = st.point_slots.offsets[range.start];
+    let pe0 = st.point_edges.offsets[range.start];
+    for k in range.clone() {
+        let e = &mut e_out[st.point_slots.offsets[k] - slot0..st.point_slots.offsets[k + 1] - slot0];
+        e.fill(SMatrix::zeros());
+        let mut c = SMatrix::<f64, D, D>::zeros();
+        let mut g = SVector::<f64, D>::zeros();
+        let xk = x[k];
+        let (host, bearing) = if D == 1 {
+            let h = ctx.host[k];
+            (h, problem.intrinsics[h].bearing(ctx.pixel[k].x, ctx.pixel[k].y))
+        } else {
+            (usize::MAX, Vector3::zeros())
+        };
+        for pe in st.point_edges.range(k) {
+            let er = st.point_edge_refs[pe];
+            let edge = &problem.edges[er.edge as usize];
+            let kt = &problem.intrinsics[edge.frame];
+            let rp = &rel[er.pair as usize];
+            let (pc, scale, depth_ok) = if D == 1 {
+                let rho = xk[0];
+                let p = rp.rotation * bearing + rp.translation * rho;
+                (p, rho, host != edge.frame && rho > 0.0 && p.z > 0.0 && p.z / rho > opts.min_depth)
+            } else {
+                let p = rp.rotation * Vector3::new(xk[0], xk[1 % D], xk[2 % D]) + rp.translation;
+                (p, 1.0, p.z > opts.min_depth)
+            };
+            let iz = 1.0 / pc.z;
+            let (xn, yn) = (pc.x * iz, pc.y * iz);
+            let residual = Vector2::new(kt.fx * xn + kt.cx - edge.target.x, kt.fy * yn + kt.cy - edge.target.y);
+            let i = pe - pe0;
+            let finite = residual.x.is_finite() && residual.y.is_finite();
+            let too_far = opts.max_residual < f64::INFINITY && residual.norm() > opts.max_residual;
+            if !(depth_ok && finite) || too_far {
+                res_out[i] = if finite { residual } else { Vector2::zeros() };
+                rob_out[i] = 0.0;
+                act_out[i] = false;
+                continue;
+            }
+            let s = edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y;
+            let (rho_s, drho) = huber(s, edge.huber);
+            res_out[i] = residual;
+            rob_out[i] = drho;
+            act_out[i] = true;
+            *cost += 0.5 * rho_s;
+            *n_active += 1;
+            let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
+
+            let jt = pose_jacobian(kt, &pc, scale);
+            let dpi = Matrix2x3::new(kt.fx * iz, 0.0, -kt.fx * xn * iz, 0.0, kt.fy * iz, -kt.fy * yn * iz);
+            let jp: SMatrix<f64, 2, D> = if D == 1 {
+                let d = dpi * rp.translation;
+                SMatrix::from_fn(|r, _| d[r])
+            } else {
+                let d = dpi * rp.rotation;
+                SMatrix::from_fn(|r, cc| d[(r, cc)])
+            };
+            let mut wjp = jp;
+            for cc in 0..D {
+                wjp[(0, cc)] *= w0;
+                wjp[(1, cc)] *= w1;
+            }
+            c += jp.transpose() * wjp;
+            g += wjp.transpose() * residual;
+            let u = jt.transpose() * wjp; // J_tᵀ W J_p, 6×D
+            if er.target_slot != NONE {
+                e[er.target_slot as usize] += u;
+            }
+            if er.host_slot != NONE {
+                e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
+            }
+            let (a, gg) = &mut pairs[er.pair as usize];
+            // The lower triangle only (A is symmetric), column by column.
+            let mut idx = 0;
+            for cc in 0..6 {
+                let (a0, a1) = (w0 * jt[(0, cc)], w1 * jt[(1, cc)]);
+                for r in cc..6 {
+                    a[idx] += a0 * jt[(0, r)] + a1 * jt[(1, r)];
+                    idx += 1;
+                }
+            }
+            let j0 = jt.row(0).transpose();
+            let j1 = jt.row(1).transpose();
+            *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
+        }
+        c_out[k - range.start] = c;
+        g_out[k - range.start] = g;
     }
-    let points = chunks
-        .into_par_iter()
-        .enumerate()
-        .map(|(k, e)| {
-            let slots = st.point_slots.row(k);
-            let mut c = SMatrix::<f64, D, D>::zeros();
-            let mut g = SVector::<f64, D>::zeros();
-            for &ei in st.point_edges.row(k) {
-                let l = &lins[ei];
-                if !l.active {
-                    continue;
-                }
-                let jp = point_jacobian::<D>(l);
-                let wjp = SMatrix::<f64, 2, D>::from_fn(|r, cc| jp[(r, cc)] * l.w[r]);
-                c += jp.transpose() * wjp;
-                g += wjp.transpose() * l.residual;
-                let u = l.d_target.transpose() * wjp; // J_tᵀ W J_p, 6×D
-                if let Some(s) = st.slot(l.target) {
-                    e[slots.binary_search(&s).expect("slot of point")] += u;
-                }
-                if l.host != l.target {
-                    if let Some(s) = st.slot(l.host) {
-                        let ad = &rel[st.edge_pair[ei]].adjoint;
-                        e[slots.binary_search(&s).expect("slot of point")] -= ad.transpose() * u;
+}
+
+/// The damped point block's Cholesky factor `L` (C + damping = L Lᵀ), inverted; zero for a
+/// point with no active edge or a failed factorisation (its update is then zero).
+#[inline]
+fn point_factor_inverse<const D: usize>(c: &SMatrix<f64, D, D>, lambda: f64, abs_damping: f64) -> SMatrix<f64, D, D> {
+    let mut damped = *c;
+    let mut any = false;
+    for i in 0..D {
+        any |= c[(i, i)] > 0.0;
+        damped[(i, i)] += lambda * c[(i, i)] + abs_damping;
+    }
+    if !any {
+        return SMatrix::zeros();
+    }
+    if D == 1 {
+        let d = damped[(0, 0)];
+        return if d > 0.0 { SMatrix::from_element(1.0 / d.sqrt()) } else { SMatrix::zeros() };
+    }
+    let Some(ch) = damped.cholesky() else { return SMatrix::zeros() };
+    let l = ch.l();
+    l.solve_lower_triangular(&SMatrix::identity()).unwrap_or_else(SMatrix::zeros)
+}
+
+/// `Σ_a E_aᵀ δp_a` of point k.
+#[inline]
+fn e_transpose_dp<const D: usize>(st: &Structure, e: &[SMatrix<f64, 6, D>], k: usize, dpose: &[f64]) -> SVector<f64, D> {
+    let mut t = SVector::<f64, D>::zeros();
+    for (i, &s) in st.point_slots.row(k).iter().enumerate() {
+        let d = Vector6::from_column_slice(&dpose[6 * s..6 * s + 6]);
+        t += e[st.point_slots.offsets[k] + i].transpose() * d;
+    }
+    t
+}
+
+/// Dense reduced system for small windows: `S = B − Ẽ Ẽᵀ`, `Ẽ_k = E_k L_k⁻ᵀ`, one
+/// (lower-triangular) matrix product, then an in-place Cholesky; all buffers preallocated.
+pub struct DenseStep<const D: usize> {
+    n: usize,
+    /// S, column-major n × n (lower triangle used).
+    s: Vec<f64>,
+    /// Ẽ, column-major n × D·M; entries outside the points' slots stay zero.
+    et: Vec<f64>,
+    /// `L_k⁻¹ g_k`, D per point.
+    h: Vec<f64>,
+    /// `L_k⁻¹` per point.
+    linv: Vec<SMatrix<f64, D, D>>,
+    v: Vec<f64>,
+    stack: MemBuffer,
+}
+
+impl<const D: usize> DenseStep<D> {
+    pub fn new(st: &Structure) -> Self {
+        let n = 6 * st.n_free;
+        let m = st.point_edges.rows();
+        let req = StackReq::any_of(&[
+            llt::factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()),
+            llt::solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq),
+        ]);
+        DenseStep {
+            n,
+            s: vec![0.0; n * n],
+            et: vec![0.0; n * D * m],
+            h: vec![0.0; D * m],
+            linv: vec![SMatrix::zeros(); m],
+            v: vec![0.0; n],
+            stack: MemBuffer::new(req),
+        }
+    }
+
+    /// Solves the damped system; returns `Some(δp)` into `dpose`, or `None` when S is not
+    /// positive definite.
+    pub fn solve(&mut self, st: &Structure, lin: &Linearization<D>, lambda: f64, abs_damping: f64, dpose: &mut [f64]) -> Option<()> {
+        let n = self.n;
+        if n == 0 {
+            return Some(());
+        }
+        // Per point: L⁻¹, h = L⁻¹ g, and Ẽ's columns (disjoint per chunk).
+        let ends = || st.chunks.iter().map(|r| r.end);
+        let items: Vec<_> = st
+            .chunks
+            .iter()
+            .cloned()
+            .zip(split_at_ends(&mut self.et, ends().map(|k| n * D * k)))
+            .zip(split_at_ends(&mut self.h, ends().map(|k| D * k)))
+            .zip(split_at_ends(&mut self.linv, ends()))
+            .map(|(((r, et), h), li)| (r, et, h, li))
+            .collect();
+        for_each(items, st.parallel, |(range, et, h, li)| {
+            for k in range.clone() {
+                let lk = k - range.start;
+                let linv = point_factor_inverse::<D>(&lin.c[k], lambda, abs_damping);
+                li[lk] = linv;
+                let hk = linv * lin.g[k];
+                h[D * lk..D * lk + D].copy_from_slice(hk.as_slice());
+                let base = lk * D * n;
+                for (i, &slot) in st.point_slots.row(k).iter().enumerate() {
+                    let el = lin.e[st.point_slots.offsets[k] + i] * linv.transpose();
+                    for cc in 0..D {
+                        let col = &mut et[base + cc * n + 6 * slot..base + cc * n + 6 * slot + 6];
+                        col.copy_from_slice(el.column(cc).as_slice());
                     }
                 }
             }
-            let mut damped = c;
-            let mut any = false;
-            for i in 0..D {
-                any |= c[(i, i)] > 0.0;
-                damped[(i, i)] += lambda * c[(i, i)] + abs_damping;
-            }
-            let c_inv = if any {
-                damped.cholesky().map(|ch| ch.inverse()).unwrap_or_else(SMatrix::zeros)
-            } else {
-                SMatrix::zeros()
-            };
-            PointSystem { c_inv, g }
-        })
-        .collect();
-    PointBlocks { points, e }
-}
-
-/// Pose blocks `B` (lower triangle, per column of the pattern) and the pose gradient.
-#[derive(Clone, Debug)]
-pub struct PoseSystem {
-    pub columns: Vec<Vec<Block>>,
-    pub g: Vec<f64>,
-}
-
-/// Assembles B and g_p per (host, target) pair: with `J_h = −J_t Ad(T_th)` every edge of a
-/// pair adds only `A = J_tᵀ W J_t` and `J_tᵀ W r`; the pair then contributes
-/// `B_tt += A`, `B_hh += Adᵀ A Ad`, `B_th −= A Ad`, `g_h −= Adᵀ (J_tᵀ W r)`.
-pub fn assemble_poses(st: &Structure, lins: &[EdgeLin], rel: &[RelativePose]) -> PoseSystem {
-    // Edges are streamed in storage order (pairs interleave there, so walking a pair's
-    // edges would miss the cache) in fixed-size chunks, each with its own per-pair sums,
-    // reduced in chunk order: deterministic for any thread count.
-    const CHUNK: usize = 2048;
-    let n_pairs = st.pairs.len();
-    let partial: Vec<Vec<(Block, SVector<f64, 6>)>> = lins
-        .par_chunks(CHUNK)
-        .enumerate()
-        .map(|(c, chunk)| {
-            let mut sums = vec![(Block::zeros(), SVector::<f64, 6>::zeros()); n_pairs];
-            for (i, l) in chunk.iter().enumerate() {
-                if !l.active {
-                    continue;
+        });
+        // S (lower) = B + damping.
+        self.s.fill(0.0);
+        for b in 0..st.n_free {
+            for (blk, &a) in lin.b[st.column_rows.range(b)].iter().zip(st.column_rows.row(b)) {
+                for cc in 0..6 {
+                    let col = 6 * b + cc;
+                    let r0 = if a == b { cc } else { 0 };
+                    for r in r0..6 {
+                        self.s[col * n + 6 * a + r] = blk[(r, cc)];
+                    }
                 }
-                let (a, g) = &mut sums[st.edge_pair[c * CHUNK + i]];
-                // Two rank-1 updates on full 6×6 columns vectorise better than a triangle.
-                let j0 = l.d_target.row(0).transpose();
-                let j1 = l.d_target.row(1).transpose();
-                let (w0, w1) = (l.w.x, l.w.y);
-                *a += (w0 * j0) * j0.transpose() + (w1 * j1) * j1.transpose();
-                *g += j0 * (w0 * l.residual.x) + j1 * (w1 * l.residual.y);
-            }
-            sums
-        })
-        .collect();
-    let sums: Vec<(Block, SVector<f64, 6>)> = (0..n_pairs)
-        .map(|p| {
-            let mut a = Block::zeros();
-            let mut g = SVector::<f64, 6>::zeros();
-            for part in &partial {
-                a += part[p].0;
-                g += part[p].1;
-            }
-            (a, g)
-        })
-        .collect();
-    let mut columns: Vec<Vec<Block>> =
-        (0..st.n_free).map(|b| vec![Block::zeros(); st.column_rows.row(b).len()]).collect();
-    let mut gp = vec![0.0; 6 * st.n_free];
-    let mut add_g = |slot: usize, v: &SVector<f64, 6>| {
-        for i in 0..6 {
-            gp[6 * slot + i] += v[i];
-        }
-    };
-    for (p, &(h, t)) in st.pairs.iter().enumerate() {
-        let (a, g) = &sums[p];
-        if h == t {
-            // World points (one pose per edge); inverse-depth self edges are never active.
-            if let Some(s) = st.slot(t) {
-                columns[s][0] += a;
-                add_g(s, g);
-            }
-            continue;
-        }
-        let ad = &rel[p].adjoint;
-        let (sh, stt) = (st.slot(h), st.slot(t));
-        if let Some(s) = stt {
-            columns[s][0] += a;
-            add_g(s, g);
-        }
-        if let Some(s) = sh {
-            columns[s][0] += ad.transpose() * a * ad;
-            add_g(s, &-(ad.transpose() * g));
-        }
-        if let (Some(sh), Some(stt)) = (sh, stt) {
-            let cross = -(a * ad); // rows of t, columns of h
-            if stt > sh {
-                let i = st.block_index(stt, sh);
-                columns[sh][i] += cross;
-            } else {
-                let i = st.block_index(sh, stt);
-                columns[stt][i] += cross.transpose();
             }
         }
+        for i in 0..n {
+            let d = &mut self.s[i * n + i];
+            *d += lambda * *d + abs_damping;
+        }
+        let m = lin.c.len();
+        let et = MatRef::from_column_major_slice(&self.et, n, D * m);
+        let mut s = MatMut::from_column_major_slice_mut(&mut self.s, n, n);
+        triangular::matmul(
+            s.as_mut(),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            et,
+            BlockStructure::Rectangular,
+            et.transpose(),
+            BlockStructure::Rectangular,
+            -1.0,
+            Par::Seq,
+        );
+        // v = g_p − Ẽ h.
+        self.v.copy_from_slice(&lin.gp);
+        matmul(
+            MatMut::from_column_major_slice_mut(&mut self.v, n, 1),
+            Accum::Add,
+            et,
+            MatRef::from_column_major_slice(&self.h, D * m, 1),
+            -1.0,
+            Par::Seq,
+        );
+        llt::factor::cholesky_in_place(s.as_mut(), Default::default(), Par::Seq, MemStack::new(&mut self.stack), Default::default())
+            .ok()?;
+        for (x, v) in dpose.iter_mut().zip(&self.v) {
+            *x = -v;
+        }
+        llt::solve::solve_in_place_with_conj(
+            s.as_ref(),
+            Conj::No,
+            MatMut::from_column_major_slice_mut(dpose, n, 1),
+            Par::Seq,
+            MemStack::new(&mut self.stack),
+        );
+        dpose.iter().all(|v| v.is_finite()).then_some(())
     }
-    PoseSystem { columns, g: gp }
-}
 
-/// The reduced camera system as blocks of S per column (lower triangle) and the rhs v.
-#[derive(Clone, Debug)]
-pub struct Reduced {
-    pub columns: Vec<Vec<Block>>,
-    pub rhs: Vec<f64>,
-}
-
-fn damp(block: &mut Block, lambda: f64, abs_damping: f64) {
-    for i in 0..6 {
-        block[(i, i)] += lambda * block[(i, i)] + abs_damping;
+    /// `δk = −L⁻ᵀ (h_k + L⁻¹ Σ_a E_aᵀ δp_a)`.
+    pub fn back_substitute(&self, st: &Structure, lin: &Linearization<D>, dpose: &[f64], dpoint: &mut [SVector<f64, D>]) {
+        let items: Vec<_> =
+            st.chunks.iter().cloned().zip(split_at_ends(dpoint, st.chunks.iter().map(|r| r.end))).collect();
+        for_each(items, st.parallel, |(range, out)| {
+            for k in range.clone() {
+                let linv = &self.linv[k];
+                let h = SVector::<f64, D>::from_column_slice(&self.h[D * k..D * k + D]);
+                let t = e_transpose_dp(st, &lin.e, k, dpose);
+                out[k - range.start] = -(linv.transpose() * (h + linv * t));
+            }
+        });
     }
 }
 
-/// `v = g_p − Σ_k E_k C_k⁻¹ g_k`.
-fn reduced_rhs<const D: usize>(st: &Structure, g: &[f64], blocks: &PointBlocks<D>) -> Vec<f64> {
-    let mut v = g.to_vec();
-    for (k, p) in blocks.points.iter().enumerate() {
-        let cg = p.c_inv * p.g;
-        let e = blocks.e_of(st, k);
-        for (i, &s) in st.point_slots.row(k).iter().enumerate() {
-            let d = e[i] * cg;
-            for r in 0..6 {
-                v[6 * s + r] -= d[r];
-            }
-        }
-    }
-    v
-}
-
-/// Sparse path: S block by block (parallel over columns, deterministic).
-pub fn reduce_blocks<const D: usize>(
+/// `gᵀδ` and `δᵀ diag(λ Hᵢᵢ + ε) δ` of a step.
+pub fn model_terms<const D: usize>(
+    lin: &Linearization<D>,
     st: &Structure,
-    poses: PoseSystem,
-    blocks: &PointBlocks<D>,
     lambda: f64,
     abs_damping: f64,
-) -> Reduced {
-    let rhs = reduced_rhs(st, &poses.g, blocks);
-    let columns: Vec<Vec<Block>> = poses
-        .columns
-        .into_par_iter()
-        .enumerate()
-        .map(|(b, mut out)| {
-            damp(&mut out[0], lambda, abs_damping);
+    dpose: &[f64],
+    dpoint: &[SVector<f64, D>],
+) -> (f64, f64) {
+    let mut gd = 0.0;
+    let mut dd = 0.0;
+    for s in 0..st.n_free {
+        let b = &lin.b[st.column_rows.offsets[s]];
+        for i in 0..6 {
+            let d = dpose[6 * s + i];
+            gd += lin.gp[6 * s + i] * d;
+            dd += d * d * (lambda * b[(i, i)] + abs_damping);
+        }
+    }
+    for (k, d) in dpoint.iter().enumerate() {
+        for i in 0..D {
+            gd += lin.g[k][i] * d[i];
+            dd += d[i] * d[i] * (lambda * lin.c[k][(i, i)] + abs_damping);
+        }
+    }
+    (gd, dd)
+}
+
+/// Sparse reduced system for large problems: S block by block (parallel over columns,
+/// deterministic), in flat block storage (`column_rows` order).
+pub struct SparseStep<const D: usize> {
+    pub columns: Vec<Block>,
+    pub rhs: Vec<f64>,
+    c_inv: Vec<SMatrix<f64, D, D>>,
+}
+
+impl<const D: usize> SparseStep<D> {
+    pub fn new(st: &Structure) -> Self {
+        SparseStep {
+            columns: vec![Block::zeros(); st.column_rows.items.len()],
+            rhs: vec![0.0; 6 * st.n_free],
+            c_inv: vec![SMatrix::zeros(); st.point_edges.rows()],
+        }
+    }
+
+    /// Forms S and v for damping λ.
+    pub fn reduce(&mut self, st: &Structure, lin: &Linearization<D>, lambda: f64, abs_damping: f64) {
+        let items: Vec<_> =
+            st.chunks.iter().cloned().zip(split_at_ends(&mut self.c_inv, st.chunks.iter().map(|r| r.end))).collect();
+        for_each(items, st.parallel, |(range, out)| {
+            for k in range.clone() {
+                let l = point_factor_inverse::<D>(&lin.c[k], lambda, abs_damping);
+                out[k - range.start] = l.transpose() * l;
+            }
+        });
+        // v = g_p − Σ_k E_k C_k⁻¹ g_k.
+        self.rhs.copy_from_slice(&lin.gp);
+        for k in 0..self.c_inv.len() {
+            let cg = self.c_inv[k] * lin.g[k];
+            for (i, &s) in st.point_slots.row(k).iter().enumerate() {
+                let d = lin.e[st.point_slots.offsets[k] + i] * cg;
+                for r in 0..6 {
+                    self.rhs[6 * s + r] -= d[r];
+                }
+            }
+        }
+        self.columns.copy_from_slice(&lin.b);
+        let c_inv = &self.c_inv;
+        let cols = split_at_ends(&mut self.columns, st.column_rows.offsets[1..].iter().copied());
+        let items: Vec<_> = cols.into_iter().enumerate().collect();
+        for_each(items, st.parallel, |(b, out)| {
+            for i in 0..6 {
+                out[0][(i, i)] += lambda * out[0][(i, i)] + abs_damping;
+            }
             let rows = st.column_rows.row(b);
             for &k in st.slot_points.row(b) {
-                let p = &blocks.points[k];
-                let e = blocks.e_of(st, k);
                 let slots = st.point_slots.row(k);
+                let e = &lin.e[st.point_slots.range(k)];
                 let ib = slots.binary_search(&b).expect("slot of point");
-                let f_b = e[ib] * p.c_inv;
+                let f_b = e[ib] * c_inv[k];
                 let mut cursor = 0;
                 for (ia, &a) in slots.iter().enumerate().skip(ib) {
                     // Both lists are sorted: advance instead of searching.
@@ -394,74 +783,18 @@ pub fn reduce_blocks<const D: usize>(
                     out[cursor] -= e[ia] * f_b.transpose();
                 }
             }
-            out
-        })
-        .collect();
-    Reduced { columns, rhs }
-}
-
-/// The symmetric dense matrix of lower-triangle blocks.
-pub fn blocks_to_dense(st: &Structure, columns: &[Vec<Block>]) -> Mat<f64> {
-    let n = 6 * st.n_free;
-    let mut s = Mat::<f64>::zeros(n, n);
-    for (b, blocks) in columns.iter().enumerate() {
-        for (blk, &a) in blocks.iter().zip(st.column_rows.row(b)) {
-            for c in 0..6 {
-                for r in 0..6 {
-                    s[(6 * a + r, 6 * b + c)] = blk[(r, c)];
-                    s[(6 * b + c, 6 * a + r)] = blk[(r, c)];
-                }
-            }
-        }
+        });
     }
-    s
-}
 
-/// Dense path: `S = B − Ẽ Ẽᵀ` with `Ẽ_k = E_k L_k`, `C_k⁻¹ = L_k L_kᵀ`, as one matrix product.
-pub fn reduce_dense<const D: usize>(
-    st: &Structure,
-    poses: PoseSystem,
-    blocks: &PointBlocks<D>,
-    lambda: f64,
-    abs_damping: f64,
-) -> (Mat<f64>, Vec<f64>) {
-    let n = 6 * st.n_free;
-    let rhs = reduced_rhs(st, &poses.g, blocks);
-    let mut columns = poses.columns;
-    for blocks in columns.iter_mut() {
-        damp(&mut blocks[0], lambda, abs_damping);
-    }
-    let mut s = blocks_to_dense(st, &columns);
-    let mut e_tilde = Mat::<f64>::zeros(n, D * blocks.points.len());
-    for (k, p) in blocks.points.iter().enumerate() {
-        let Some(l) = p.c_inv.cholesky().map(|c| c.l()) else { continue };
-        let e = blocks.e_of(st, k);
-        for (i, &slot) in st.point_slots.row(k).iter().enumerate() {
-            let el = e[i] * l;
-            for c in 0..D {
-                for r in 0..6 {
-                    e_tilde[(6 * slot + r, D * k + c)] = el[(r, c)];
-                }
+    /// `δk = −C_k⁻¹ (g_k + Σ_a E_aᵀ δp_a)`.
+    pub fn back_substitute(&self, st: &Structure, lin: &Linearization<D>, dpose: &[f64], dpoint: &mut [SVector<f64, D>]) {
+        let items: Vec<_> =
+            st.chunks.iter().cloned().zip(split_at_ends(dpoint, st.chunks.iter().map(|r| r.end))).collect();
+        for_each(items, st.parallel, |(range, out)| {
+            for k in range.clone() {
+                let t = e_transpose_dp(st, &lin.e, k, dpose);
+                out[k - range.start] = -(self.c_inv[k] * (lin.g[k] + t));
             }
-        }
+        });
     }
-    matmul(s.as_mut(), Accum::Add, e_tilde.as_ref(), e_tilde.transpose(), -1.0, Par::Seq);
-    (s, rhs)
-}
-
-/// Point updates from the pose update (parallel over points).
-pub fn back_substitute<const D: usize>(st: &Structure, blocks: &PointBlocks<D>, dpose: &[f64]) -> Vec<SVector<f64, D>> {
-    (0..blocks.points.len())
-        .into_par_iter()
-        .map(|k| {
-            let p = &blocks.points[k];
-            let e = blocks.e_of(st, k);
-            let mut rhs = p.g;
-            for (i, &s) in st.point_slots.row(k).iter().enumerate() {
-                let d = SVector::<f64, 6>::from_column_slice(&dpose[6 * s..6 * s + 6]);
-                rhs += e[i].transpose() * d;
-            }
-            -(p.c_inv * rhs)
-        })
-        .collect()
 }

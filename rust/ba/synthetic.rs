@@ -126,3 +126,22 @@ pub fn global(n: usize, m: usize, noise_px: f64, seed: u64) -> (Problem, Problem
     }
     (gt, start)
 }
+
+/// The world-point twin of an inverse-depth problem (as `benches/compare_ba.py` builds it):
+/// each point becomes `T_hw⁻¹ (bearing / ρ)`, and its host observation becomes one more edge
+/// (unit weight, no Huber); edges are sorted by (point, frame).
+pub fn to_world(p: &Problem) -> Problem {
+    let Points::InverseDepth { host, pixel, inverse_depth } = &p.points else { return p.clone() };
+    let points = (0..inverse_depth.len())
+        .map(|i| {
+            let k = &p.intrinsics[host[i]];
+            p.poses[host[i]].inverse().act(&(k.bearing(pixel[i].x, pixel[i].y) / inverse_depth[i]))
+        })
+        .collect();
+    let mut edges = p.edges.clone();
+    for i in 0..inverse_depth.len() {
+        edges.push(Edge { point: i, frame: host[i], target: pixel[i], weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
+    }
+    edges.sort_by_key(|e| (e.point, e.frame));
+    Problem { poses: p.poses.clone(), n_fixed: p.n_fixed, intrinsics: p.intrinsics.clone(), points: Points::World(points), edges }
+}
