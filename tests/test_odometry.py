@@ -144,9 +144,19 @@ def test_frontends_follow_the_protocol(name, short_seq):
     assert len(m.track(gray[5])) == 0
 
 
-def test_gmm_refinement_is_not_available_yet():
-    with pytest.raises(NotImplementedError, match="Geometric Mamba"):
-        Odometry(camera=Camera((100, 100, 50, 50), 100, 100), refine="gmm")
+def test_gmm_refinement_in_the_tracker(short_seq):
+    """refine="gmm": the shipped GMM refines every frame's observations (p + Δp, w); the
+    tracker stays accurate (measured 0.31 % of the path with KLT on the 90-frame slow
+    sequence, 0.28 % without the refinement)."""
+    seq, frames = short_seq
+    odo, results, res = _run(seq, frames, refine="gmm")
+    _assert_finite_results(results)
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / \
+        _path_length(seq.ground_truth)
+    assert rel <= 0.02, f"ATE {100 * rel:.2f} % of the path"
+    with pytest.raises(ValueError, match="weights"):
+        Odometry(camera=seq.camera, refine="gmm", frontend__weights="/nonexistent.pt")
 
 
 def _untrained_learned_matcher(tmp_path, monkeypatch):
@@ -468,8 +478,7 @@ def test_cli_errors(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("hello")
     assert main(["run", str(tmp_path / "notes.txt"), "--quiet"]) == 1
     assert "not a sequence" in capsys.readouterr().err
-    assert main(["run", str(tmp_path / "notes.txt"), "--quiet", "--refine", "gmm"]) == 1
-    assert "Geometric Mamba" in capsys.readouterr().err
+    assert main(["run", str(tmp_path), "--quiet", "--stride", "0"]) != 0
 
 
 def test_cli_demo(tmp_path, capsys):

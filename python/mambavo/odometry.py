@@ -35,16 +35,11 @@ from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert, 
                           to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
 
-__all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES",
-           "check_supported"]
+__all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
 
 INITIALISING, TRACKING, LOST, RECOVERED = "initialising", "tracking", "lost", "recovered"
 #: The tracking status of a frame.
 STATUSES = (INITIALISING, TRACKING, LOST, RECOVERED)
-
-_GMM_UNAVAILABLE = (
-    "refine='gmm' needs the Geometric Mamba Module (paper §3.2, issue 6), which is not part "
-    "of this installation yet; use refine='none' (robust BA with the matcher's weights)")
 
 
 @dataclass(frozen=True)
@@ -129,13 +124,6 @@ class _Frame:
     T_guess: Optional[np.ndarray] = None
 
 
-def check_supported(config: Config) -> None:
-    """Raises NotImplementedError for the parts of the configuration that need components
-    not built yet (the networks, loop closure)."""
-    if config.refine == "gmm":
-        raise NotImplementedError(_GMM_UNAVAILABLE)
-
-
 def _as_camera(camera, shape) -> Camera:
     if isinstance(camera, Camera):
         return camera
@@ -175,9 +163,15 @@ class Odometry:
         if not isinstance(config, Config):
             raise TypeError(f"config must be a mambavo.config.Config, got "
                             f"{type(config).__name__}")
-        check_supported(config)
         self.config = config
         self.matcher = make_matcher(config.frontend)
+        # refine="gmm": the GMM refinement of each frame's observations (paper §3.2).
+        self._refiner = None
+        if config.refine == "gmm":
+            from .refine import GMMRefiner
+
+            self._refiner = GMMRefiner(config.frontend.weights or None,
+                                       device=config.frontend.device)
         # Loop closure (MambaVO++): grey images of recent frames and of window keyframes
         # (the closer extracts ORB from a keyframe when it leaves the window).
         self._closer = None
@@ -360,32 +354,59 @@ class Odometry:
         if float(gray.std()) < self.config.tracking.min_image_std:
             return self._unplaced(rec, "featureless image (all black, all white or uniform)",
                                   count=False)
-        if self._closer is not None:
-            self._loop_before(index, gray)
+        if self._closer is not None or self._refiner is not None:
+            self._keep_gray(index, gray)
         if self._state == INITIALISING:
             result = self._initialise(rec, gray, colour, dmap)
         else:
             result = self._track(rec, gray, colour, dmap)
-        if self._closer is not None:
-            self._loop_after()
+        if self._closer is not None or self._refiner is not None:
+            self._keep_keyframe_grays()
         return result
 
     # --- loop closure -----------------------------------------------------------------------
-    def _loop_before(self, index: int, gray: np.ndarray) -> None:
+    def _keep_gray(self, index: int, gray: np.ndarray) -> None:
         """Takes a published loop correction (if any) and keeps this frame's grey image
         while it may still become a keyframe (the bootstrap makes earlier frames ones)."""
-        corr = self._closer.poll()
-        if corr is not None:
-            self._apply_loop_correction(corr)
+        if self._closer is not None:
+            corr = self._closer.poll()
+            if corr is not None:
+                self._apply_loop_correction(corr)
         self._recent_gray[index] = gray
         keep = self.config.init.max_frames + 2
         for old in [i for i in self._recent_gray if i <= index - keep]:
             del self._recent_gray[old]
 
-    def _loop_after(self) -> None:
-        for f in self.graph.window_frames:
+    def _keep_keyframe_grays(self) -> None:
+        """Grey images of the window keyframes (the GMM refiner's reference images, the
+        loop closer's input when they leave the window)."""
+        window = self.graph.window_frames if self.graph is not None else []
+        for f in window:
             if f not in self._kf_gray and f in self._recent_gray:
                 self._kf_gray[f] = self._recent_gray[f]
+        if self._closer is None:      # nobody else takes them when they leave
+            for f in [f for f in self._kf_gray if f not in set(window)]:
+                del self._kf_gray[f]
+
+    def _refine_observations(self, obs: Observations, gray: np.ndarray) -> Observations:
+        """refine="gmm": p_t + Δp_t and w_t (GMM, eq. 5-9) for the observations of the
+        reference keyframe's tracks; the others are kept as they are."""
+        ref = self.graph.reference
+        gray_ref = self._kf_gray.get(ref.frame) if ref is not None else None
+        if gray_ref is None or not len(obs):
+            return obs
+        jr = ref.lookup(obs.ids)
+        sel = np.nonzero(jr >= 0)[0]
+        if not len(sel):
+            return obs
+        uv_t, w = self._refiner.refine(gray_ref, gray, ref.uv[jr[sel]], obs.uv[sel],
+                                       obs.ids[sel])
+        uv = obs.uv.copy()
+        weights = obs.weights.copy()
+        uv[sel] = uv_t
+        # Weight 0 = the GMM rejects the match; keep it positive (the BA's information).
+        weights[sel] = weights[sel] * np.clip(w, 1e-3, 1.0)
+        return Observations(obs.ids, uv, weights)
 
     def _keyframe_to_loop_closer(self, kf, X: np.ndarray) -> None:
         """``graph.on_evict``: a keyframe left the window (its pose is final): queue it."""
@@ -644,6 +665,8 @@ class Odometry:
         self._anchor_speed = speed if speed and speed > 0 else None
         self.graph.reset()
         self.matcher.reset()
+        if self._refiner is not None:
+            self._refiner.reset()
         self._matcher_T = None
         self._init_ref = None
         self._state = INITIALISING
@@ -994,6 +1017,8 @@ class Odometry:
         g = self.graph
         tc = self.config.tracking
         obs = self.matcher.track(gray, self._hint(rec.index))
+        if self._refiner is not None:
+            obs = self._refine_observations(obs, gray)
         slots = g.lookup(obs.ids)
         X = g.world_points(slots)
         has = np.all(np.isfinite(X), axis=1)

@@ -17,7 +17,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frontend", choices=FRONTENDS, default=None,
                         help="feature front end (default: the preset's, klt)")
     parser.add_argument("--refine", choices=REFINEMENTS, default=None,
-                        help="match refinement: none (robust BA) or gmm (needs the networks)")
+                        help="match refinement: none (robust BA with the matcher weights) or gmm (the GMM of the shipped weights)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -77,7 +77,6 @@ def _print_warning(message: str) -> None:
 def run_command(args: argparse.Namespace) -> int:
     from .config import Config
     from .data import load_sequence
-    from .odometry import check_supported
     from .eval.io import write_trajectory
     from .run import evaluate_run, format_report, plot_run, run_sequence, save_map
 
@@ -87,8 +86,7 @@ def run_command(args: argparse.Namespace) -> int:
         return _fail(f"--max-frames must be >= 1, got {args.max_frames}")
     try:
         cfg = Config.from_preset(args.preset, **_overrides(args))
-        check_supported(cfg)
-    except (ValueError, NotImplementedError) as exc:
+    except ValueError as exc:
         return _fail(str(exc))
     try:
         seq = load_sequence(args.path, stride=args.stride)
@@ -97,9 +95,7 @@ def run_command(args: argparse.Namespace) -> int:
     try:
         report = run_sequence(seq, cfg, max_frames=args.max_frames, progress=not args.quiet,
                               viz=args.viz, use_depth=args.use_depth, warn=_print_warning)
-    except NotImplementedError as exc:
-        return _fail(str(exc))
-    except ImportError as exc:
+    except (ImportError, ValueError) as exc:  # a missing extra, or unusable weights
         return _fail(str(exc))
     write_trajectory(args.out, report.result.trajectory, args.format)
     print(f"trajectory ({len(report.result.trajectory)} poses) written to {args.out}")
@@ -134,7 +130,7 @@ def demo_command(args: argparse.Namespace) -> int:
         report = run_demo(args.out_dir, frames=args.frames, seed=args.seed, preset=args.preset,
                           frontend=args.frontend, progress=not args.quiet,
                           refine=args.refine)
-    except NotImplementedError as exc:
+    except ValueError as exc:
         return _fail(str(exc))
     print(f"mambavo demo: synthetic room, {report.frames} frames at 320x240 "
           f"(seed {args.seed})")

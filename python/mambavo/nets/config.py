@@ -106,8 +106,16 @@ class GMMConfig:
     window: int = 10         # W: past frames; the sequence is [H_{t-1}, M_{t-W}, ..., M_t]
     fusion_kernel: int = 1   # Conv1d kernel over the edges in eq. 6 (1: no mixing)
     head_hidden: int = 0     # RefineHead hidden width (0: = dim)
+    # Local correlation cue (not in the paper; 0: off, the paper's tokens): the reference
+    # pixel's fine feature correlated with the target's fine map on a (2r+1)² grid of
+    # ``corr_spacing`` px around the observation, embedded and added to F_t.
+    corr_radius: int = 0
+    corr_spacing: float = 1.5
+    delta_scale: float = 1.0  # RefineHead's Δp output is multiplied by this (pixels)
 
     def __post_init__(self) -> None:
+        _check(self.corr_radius >= 0 and self.corr_spacing > 0 and self.delta_scale > 0,
+               "corr_radius must be >= 0, corr_spacing and delta_scale > 0")
         _check(self.dim % self.heads == 0, f"GMM dim {self.dim} not divisible by "
                                            f"{self.heads} heads")
         _check(self.blocks >= 1 and self.d_state >= 1 and self.d_conv >= 1

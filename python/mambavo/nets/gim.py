@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+import torch
 from torch import Tensor, nn
 
 from .common import FeatureMap
@@ -108,3 +109,27 @@ class GIM(nn.Module):
             m = mask[..., None].to(G.dtype)
             G, C = G * m, C * m
         return G, C, self.fusion(G, C, mask)
+
+    @staticmethod
+    def correlation_at(feats: PairFeatures, points_r: Tensor, points_t: Tensor,
+                       radius: int, spacing: float, mask: Optional[Tensor] = None
+                       ) -> Tensor:
+        """Local correlation (B, N, (2r+1)²): the reference fine feature at ``points_r``
+        (B, N, 2) dotted (÷ √C) with the target fine map sampled on the grid
+        ``points_t + spacing · (dx, dy)``, dx, dy ∈ [−r, r] (row-major, dy outer).
+        Parameter-free; zeros where ``mask`` (B, N) is False. Not part of the paper's
+        tokens: the GMM's optional correlation cue (``GMMConfig.corr_radius``)."""
+        if radius < 0 or spacing <= 0:
+            raise ValueError(f"radius must be >= 0 and spacing > 0, got {radius}, {spacing}")
+        b, n = points_t.shape[:2]
+        f_r = feats.fine_r.sample(points_r)                                  # (B, N, C)
+        r = torch.arange(-radius, radius + 1, device=points_t.device,
+                         dtype=points_t.dtype) * spacing
+        dy, dx = torch.meshgrid(r, r, indexing="ij")
+        off = torch.stack([dx, dy], -1).reshape(-1, 2)                       # (S, 2)
+        grid = (points_t[:, :, None, :] + off).reshape(b, -1, 2)             # (B, N S, 2)
+        f_t = feats.fine_t.sample(grid).reshape(b, n, off.shape[0], -1)      # (B, N, S, C)
+        corr = (f_t * f_r[:, :, None, :]).sum(-1) / float(f_r.shape[-1]) ** 0.5
+        if mask is not None:
+            corr = corr * mask[..., None].to(corr.dtype)
+        return corr

@@ -32,7 +32,7 @@ from .common import MultiHeadAttention
 from .config import GMMConfig
 from .mamba import MambaStack
 
-__all__ = ["HistoryFusion", "RefineHead", "GMM", "GMMOutput"]
+__all__ = ["HistoryFusion", "RefineHead", "CorrelationEmbed", "GMM", "GMMOutput"]
 
 
 class HistoryFusion(nn.Module):
@@ -58,10 +58,12 @@ class HistoryFusion(nn.Module):
 
 class RefineHead(nn.Module):
     """Eq. 8: ``forward(M (..., D)) -> (Δp (..., 2), w (..., 2))`` from two MLPs; w is a
-    sigmoid, so positive and bounded (as DPVO's/DROID's confidence weights)."""
+    sigmoid, so positive and bounded (as DPVO's/DROID's confidence weights). Δp is the MLP
+    output times ``delta_scale`` (1: the plain MLP; > 1 lets Δp reach pixels faster)."""
 
-    def __init__(self, dim: int, hidden: int):
+    def __init__(self, dim: int, hidden: int, delta_scale: float = 1.0):
         super().__init__()
+        self.delta_scale = float(delta_scale)
         self.delta = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 2))
         self.weight = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 2))
         with torch.no_grad():  # start near Δp = 0
@@ -69,7 +71,38 @@ class RefineHead(nn.Module):
             self.delta[2].bias.zero_()
 
     def forward(self, m: Tensor) -> Tuple[Tensor, Tensor]:
-        return self.delta(m), torch.sigmoid(self.weight(m))
+        d = self.delta(m)
+        return (d * self.delta_scale if self.delta_scale != 1.0 else d), \
+            torch.sigmoid(self.weight(m))
+
+
+class CorrelationEmbed(nn.Module):
+    """The optional correlation cue (``GMMConfig.corr_radius`` > 0; not in the paper).
+
+    ``forward(corr (..., S)) -> (..., D)``: softmax of the S = (2r+1)² correlations, its
+    expected offset (in units of the grid radius) and its peak, through a 2-layer MLP. The
+    last layer starts at zero, so an untrained embedding leaves F_t unchanged."""
+
+    def __init__(self, radius: int, dim: int):
+        super().__init__()
+        self.radius = int(radius)
+        side = 2 * self.radius + 1
+        r = torch.arange(-self.radius, self.radius + 1, dtype=torch.float32) / max(
+            self.radius, 1)
+        dy, dx = torch.meshgrid(r, r, indexing="ij")
+        self.register_buffer("offsets", torch.stack([dx, dy], -1).reshape(side * side, 2),
+                             persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(side * side + 3, dim), nn.GELU(),
+                                 nn.Linear(dim, dim))
+        with torch.no_grad():
+            self.mlp[2].weight.zero_()
+            self.mlp[2].bias.zero_()
+
+    def forward(self, corr: Tensor) -> Tensor:
+        p = torch.softmax(corr, -1)
+        mean = p @ self.offsets.to(p.dtype)
+        peak = p.amax(-1, keepdim=True)
+        return self.mlp(torch.cat([p, mean, peak], -1))
 
 
 @dataclass
@@ -97,7 +130,10 @@ class GMM(nn.Module):
     scan_mode=None) -> GMMOutput`` with ``F_t`` (B, N, D) the fused matching features of
     the current frame's edges (eq. 4), ``H_prev`` (B, N, D) = H_{t−1}, ``M_past``
     (B, N, W', D) the matching tokens of the W' previous frames (oldest first; W' may be
-    0 … W), ``point_mask`` (B, N), ``edge_mask`` (B, N, W'+1) (last column: frame t).
+    0 … W), ``point_mask`` (B, N), ``edge_mask`` (B, N, W'+1) (last column: frame t),
+    ``corr`` (B, N, (2r+1)²) the optional local correlation of frame t's edges
+    (:meth:`mambavo.nets.gim.GIM.correlation_at`; used only when ``cfg.corr_radius`` > 0,
+    ignored otherwise).
     :meth:`init_history` gives H for a point's first frame.
     """
 
@@ -111,8 +147,11 @@ class GMM(nn.Module):
         self.mamba = MambaStack(d, cfg.blocks, d_state=cfg.d_state, d_conv=cfg.d_conv,
                                 expand=cfg.expand, scan_mode=scan_mode,
                                 chunk_size=chunk_size)
-        self.head = RefineHead(d, cfg.head_hidden or d)
+        self.head = RefineHead(d, cfg.head_hidden or d, cfg.delta_scale)
         self.gru = nn.GRUCell(d, d)
+        # optional, created last so that the paper's modules keep their initialisation
+        self.corr_embed = (CorrelationEmbed(cfg.corr_radius, d) if cfg.corr_radius > 0
+                           else None)
 
     def init_history(self, F: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         """H for the first frame of the points, from their matching features F (B, N, D)
@@ -122,7 +161,8 @@ class GMM(nn.Module):
 
     def forward(self, F_t: Tensor, H_prev: Tensor, M_past: Optional[Tensor] = None, *,
                 point_mask: Optional[Tensor] = None, edge_mask: Optional[Tensor] = None,
-                scan_mode: Optional[str] = None) -> GMMOutput:
+                scan_mode: Optional[str] = None, corr: Optional[Tensor] = None
+                ) -> GMMOutput:
         b, n, d = F_t.shape
         if d != self.cfg.dim or H_prev.shape != F_t.shape:
             raise ValueError(f"F_t and H_prev must be (B, N, {self.cfg.dim}), got "
@@ -141,6 +181,12 @@ class GMM(nn.Module):
             raise ValueError(f"edge_mask must be (B, N, {w + 1}), got {tuple(em.shape)}")
         em = em & pm[..., None]
         cur = em[..., -1]
+        if corr is not None and self.corr_embed is not None:
+            side = 2 * self.corr_embed.radius + 1
+            if corr.shape != (b, n, side * side):
+                raise ValueError(f"corr must be (B, N, {side * side}), got "
+                                 f"{tuple(corr.shape)}")
+            F_t = F_t + self.corr_embed(corr.to(F_t.dtype)) * cur[..., None].to(F_t.dtype)
         m_t = self.fusion(F_t, H_prev, cur, pm)                              # (B, N, D)
         h_tok = (H_prev + self.history_embed) * pm[..., None].to(F_t.dtype)
         seq = torch.cat([h_tok[:, :, None], M_past, m_t[:, :, None]], 2)     # (B, N, W+2, D)

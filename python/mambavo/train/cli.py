@@ -19,6 +19,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="of which GIM matcher pre-training steps")
     p.add_argument("--out", required=True, help="output folder (log.csv, last.pt, model.pt)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--stop-at", type=int, default=None, metavar="STEP",
+                   help="stop (with a checkpoint) at STEP of the --steps schedule")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="warm start: network weights from CKPT (model.pt or last.pt)")
     p.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -74,9 +78,15 @@ def run(args: argparse.Namespace) -> int:
     from .trainer import Trainer
 
     cfg = config_from_args(args)
-    trainer = Trainer(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    trainer = Trainer(cfg, args.out, resume=args.resume, progress=not args.no_progress,
+                      init_from=args.init)
+    if trainer.is_main and trainer.init_missing:
+        print(f"init: {len(trainer.init_missing)} tensors not in {args.init}, kept as "
+              f"initialised: {', '.join(trainer.init_missing[:8])}")
     try:
-        trainer.train()
+        if args.stop_at is not None and args.stop_at < 1:
+            raise ValueError(f"--stop-at must be >= 1, got {args.stop_at}")
+        trainer.train(args.stop_at)
         if trainer.is_main:
             last = trainer.history[-1] if trainer.history else {}
             print(f"step {trainer.step}: loss {last.get('loss', float('nan'))}, "

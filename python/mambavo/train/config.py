@@ -92,13 +92,16 @@ class DataConfig:
 class ModelConfig:
     """The networks (a :mod:`mambavo.nets.config` preset, ``k`` points per window) and the
     differentiable BA (``ba_iterations`` Rust LM iterations before the differentiable
-    Gauss–Newton step, ``ba_damping``)."""
+    Gauss–Newton step, ``ba_damping``). ``obs_noise_px``: the largest σ (px) of the
+    training-only noise on the observations fed to the GMM
+    (:class:`~mambavo.train.model.WindowModel`)."""
 
     net: str = "default"
     k: int = 48
     ba_iterations: int = 4
     ba_damping: float = 1e-4
     pnp_threshold_px: float = 2.0
+    obs_noise_px: float = 0.0
     # overrides of the net preset's sections (tiny networks for tests), e.g.
     # {"matcher": {"dims": [16, 24, 32]}, "gmm": {"dim": 32}}
     net_overrides: Dict[str, Dict[str, Any]] = field(default_factory=dict)
@@ -112,6 +115,8 @@ class ModelConfig:
                "an integer >= 0", self.ba_iterations)
         _check(_is_num(self.ba_damping) and self.ba_damping >= 0, "model.ba_damping",
                "a number >= 0", self.ba_damping)
+        _check(_is_num(self.obs_noise_px) and self.obs_noise_px >= 0, "model.obs_noise_px",
+               "a number >= 0", self.obs_noise_px)
         _check(_is_num(self.pnp_threshold_px) and self.pnp_threshold_px > 0,
                "model.pnp_threshold_px", "a number > 0", self.pnp_threshold_px)
         _check(isinstance(self.net_overrides, Mapping), "model.net_overrides", "a mapping",
@@ -126,13 +131,19 @@ class LossConfig:
     match loss alone drives every w to 0); ``max_match_error``: edges whose refined match
     is further than this (px) from the truth are left out of eq. 11 (None: keep all);
     ``matcher_weight``: weight of the LoFTR-family matcher loss added during joint
-    training (0: none; pre-training always uses it)."""
+    training (0: none; pre-training always uses it); ``epe_weight``: weight of an
+    unweighted end-point loss of p + Δp (mean ‖p̃ − p‖ over the edges, same
+    ``max_match_error``) added during joint training (0: none, the paper's losses only);
+    ``weight_anchor``: weight of (mean(w) − 0.5)² (the normalised eq. 11 leaves the scale of
+    w free, and the BA's damping lets small w switch the BA off; 0: none)."""
 
     pose_pairs: str = "unordered"
     reduction: str = "mean"
     normalize_weights: bool = True
     max_match_error: Optional[float] = 32.0
     matcher_weight: float = 0.0
+    epe_weight: float = 0.0
+    weight_anchor: float = 0.0
 
     def validate(self) -> None:
         _check(self.pose_pairs in ("unordered", "ordered"), "loss.pose_pairs",
@@ -146,6 +157,10 @@ class LossConfig:
                "loss.max_match_error", "None or a number > 0", self.max_match_error)
         _check(_is_num(self.matcher_weight) and self.matcher_weight >= 0,
                "loss.matcher_weight", "a number >= 0", self.matcher_weight)
+        _check(_is_num(self.epe_weight) and self.epe_weight >= 0,
+               "loss.epe_weight", "a number >= 0", self.epe_weight)
+        _check(_is_num(self.weight_anchor) and self.weight_anchor >= 0,
+               "loss.weight_anchor", "a number >= 0", self.weight_anchor)
 
 
 @dataclass
@@ -172,7 +187,9 @@ class TAPConfig:
 @dataclass
 class OptimConfig:
     """AdamW with linear warm-up and cosine decay to ``min_lr_ratio`` × ``lr``; gradient
-    clipping at ``clip`` (global norm; 0: off)."""
+    clipping at ``clip`` (global norm; 0: off). ``matcher_lr_scale``: multiplier of the
+    learning rate of GIM's matcher (``gim.matcher.*``) in the joint phase (e.g. 0.1 keeps
+    a pre-trained matcher from drifting; 0 freezes it)."""
 
     lr: float = 3e-4
     weight_decay: float = 1e-4
@@ -180,6 +197,7 @@ class OptimConfig:
     warmup: int = 50
     min_lr_ratio: float = 0.05
     clip: float = 1.0
+    matcher_lr_scale: float = 1.0
 
     def validate(self) -> None:
         _check(_is_num(self.lr) and self.lr > 0, "optim.lr", "a number > 0", self.lr)
@@ -192,6 +210,8 @@ class OptimConfig:
         _check(_is_num(self.min_lr_ratio) and 0 <= self.min_lr_ratio <= 1,
                "optim.min_lr_ratio", "a number in [0, 1]", self.min_lr_ratio)
         _check(_is_num(self.clip) and self.clip >= 0, "optim.clip", "a number >= 0", self.clip)
+        _check(_is_num(self.matcher_lr_scale) and self.matcher_lr_scale >= 0,
+               "optim.matcher_lr_scale", "a number >= 0", self.matcher_lr_scale)
 
 
 _SECTIONS = {"data": DataConfig, "model": ModelConfig, "loss": LossConfig, "tap": TAPConfig,

@@ -10,7 +10,9 @@ For a window of W frames with frame 0 as the host (the reference keyframe r):
 4. Observations p_τ^i: the points reprojected with the initial poses (the Point-Frame
    Graph's edges), tokens F_τ^i = ReLU(Conv1d(concat(G, C))) there (eq. 4).
 5. GMM over the frames in order (history fusion, Mamba blocks, RefineHead, GRU; eq. 5–9):
-   its last call gives Δp_τ^i and w_τ^i for every edge of the window.
+   its last call gives Δp_τ^i and w_τ^i for every edge of the window. With
+   ``GMMConfig.corr_radius`` > 0 each frame's tokens also get the local correlation of the
+   host pixel's fine feature around p_τ^i (:meth:`GIM.correlation_at`; not in the paper).
 6. Differentiable BA (eq. 8) on targets p + Δp with weights w; frame 0 fixed.
 
 Poses are window-local: frame 0 is the world (identity). Gradients reach GIM (through the
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict
 
 import numpy as np
 import torch
@@ -97,13 +99,19 @@ class WindowModel(nn.Module):
         ba_iterations, ba_damping: of :class:`~mambavo.ba.DifferentiableBA`.
         pnp_threshold_px: RANSAC threshold of the pose initialisation.
         seed: initialisation seed of the networks.
+        obs_noise_px: in training mode only, Gaussian noise added to the observations
+            p_τ^i before the GMM, with a per-edge σ uniform in [0, obs_noise_px] px
+            (clipped at 3σ; 0: none), so that Δp sees both exact and perturbed edges.
     """
 
     def __init__(self, net_cfg, k: int = 48, ba_iterations: int = 4, ba_damping: float = 1e-4,
-                 pnp_threshold_px: float = 2.0, seed: int = 0):
+                 pnp_threshold_px: float = 2.0, seed: int = 0, obs_noise_px: float = 0.0):
         super().__init__()
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
+        if not obs_noise_px >= 0:
+            raise ValueError(f"obs_noise_px must be >= 0, got {obs_noise_px}")
+        self.obs_noise_px = float(obs_noise_px)
         self.net_cfg = net_cfg
         self.k = int(k)
         self.pnp_threshold_px = float(pnp_threshold_px)
@@ -117,7 +125,7 @@ class WindowModel(nn.Module):
         """From a :class:`~mambavo.train.config.TrainConfig`."""
         m = cfg.model
         return cls(cfg.net_config(), m.k, m.ba_iterations, m.ba_damping, m.pnp_threshold_px,
-                   cfg.seed)
+                   cfg.seed, m.obs_noise_px)
 
     def _autocast(self, device: torch.device):
         if self.amp and device.type == "cuda":
@@ -218,11 +226,26 @@ class WindowModel(nn.Module):
                   & (p_init[..., 1] <= h - 1) & torch.isfinite(p_init).all(-1) & (zt > 1e-3))
         edge = inside & pmask[None]
         p_init = torch.where(edge[..., None], p_init, px.double()[None].expand_as(p_init))
+        if self.training and self.obs_noise_px > 0:
+            # training only: perturbed observations, so that Δp has errors to undo (a
+            # match of a front end is off by a few pixels; PnP reprojections much less);
+            # σ per edge uniform in [0, obs_noise_px]: exact edges must be left alone
+            g = torch.Generator().manual_seed(int(seed) * 7919 + 17)
+            noise = torch.randn(p_init.shape, generator=g, dtype=torch.float64)
+            sigma = torch.rand(p_init.shape[:-1] + (1,), generator=g, dtype=torch.float64)
+            noise = (noise.clamp(-3, 3) * sigma * self.obs_noise_px).to(dev)
+            p_init = torch.where(edge[..., None], p_init + noise, p_init)
+            p_init[..., 0] = p_init[..., 0].clamp(0, w - 1)
+            p_init[..., 1] = p_init[..., 1].clamp(0, h - 1)
         p_init32 = p_init.float()
         with self._autocast(dev):
             ctx = self.gim.context(images)
             pair = PairFeatures(mout.fine0, mout.fine1, FeatureMap(ctx.data[1:], ctx.stride))
             _, _, F_t = self.gim.tokens_at(pair, p_init32, edge)               # (W-1, N, D)
+            gcfg = self.gmm.cfg
+            corr = (self.gim.correlation_at(pair, px[None].expand(W - 1, -1, -1), p_init32,
+                                            gcfg.corr_radius, gcfg.corr_spacing, edge)
+                    if gcfg.corr_radius > 0 else None)                       # (W-1, N, S)
             host = PairFeatures(FeatureMap(mout.fine0.data[:1], mout.fine0.stride),
                                 FeatureMap(mout.fine0.data[:1], mout.fine0.stride),
                                 FeatureMap(ctx.data[:1], ctx.stride))
@@ -237,7 +260,8 @@ class WindowModel(nn.Module):
                 em = torch.stack(cols, -1)                                     # (1, N, tau+1)
                 past = M[:, :, -self.gmm.cfg.window:] if self.gmm.cfg.window else M[:, :, :0]
                 em = em[:, :, -(past.shape[2] + 1):]
-                out = self.gmm(F_t[tau - 1:tau], H, past, point_mask=pm, edge_mask=em)
+                out = self.gmm(F_t[tau - 1:tau], H, past, point_mask=pm, edge_mask=em,
+                               corr=None if corr is None else corr[tau - 1:tau])
                 H, M = out.history, out.tokens
         ncols = out.delta.shape[2]
         delta = out.delta[0, :, ncols - (W - 1):].transpose(0, 1).float()       # (W-1, N, 2)
@@ -262,8 +286,9 @@ class WindowModel(nn.Module):
     def forward(self, window: Window, mode: str = "joint", loss_cfg=None,
                 seed: int = 0) -> Dict[str, Tensor]:
         """Loss tensors of ``window``: ``mode='pretrain'`` → ``{'matcher'}`` (LoFTR coarse
-        + fine); ``'joint'`` → ``{'pose', 'match_hat'}`` (eq. 10, 11) and ``'matcher'``
-        when ``loss_cfg.matcher_weight`` > 0. Diagnostics are returned as 0-d tensors
+        + fine); ``'joint'`` → ``{'pose', 'match_hat'}`` (eq. 10, 11), ``'matcher'``
+        when ``loss_cfg.matcher_weight`` > 0 and ``'epe_loss'`` (mean end-point error of
+        p + Δp, w = 1) when ``loss_cfg.epe_weight`` > 0. Diagnostics are returned as 0-d tensors
         without gradient (``'ate_init'`` … see :meth:`run`)."""
         if mode not in ("pretrain", "joint"):
             raise ValueError(f"mode must be 'pretrain' or 'joint', got {mode!r}")
@@ -293,6 +318,18 @@ class WindowModel(nn.Module):
             normalize_weights=loss_cfg.normalize_weights if loss_cfg is not None else False,
             max_error=loss_cfg.max_match_error if loss_cfg is not None else None,
             reduction=red)
+        epe_w = loss_cfg.epe_weight if loss_cfg is not None else 0.0
+        if epe_w > 0:
+            # unweighted end-point term for Δp (w = 1): eq. 11's normalised w can move all
+            # its weight onto a few edges, leaving Δp of the others without gradient
+            losses["epe_loss"] = match_loss(
+                out.refined.float(), gt.float(), torch.ones_like(out.weights),
+                ok & out.edge_mask, max_error=loss_cfg.max_match_error, reduction="mean")
+        anchor = loss_cfg.weight_anchor if loss_cfg is not None else 0.0
+        sel_w = ok & out.edge_mask
+        if anchor > 0 and bool(sel_w.any()):
+            # eq. 11 with normalised w (and the BA) leave the scale of w free; pin its mean
+            losses["w_anchor"] = (out.weights[sel_w].mean() - 0.5) ** 2
         with torch.no_grad():
             losses["pose_init"] = pose_loss(out.poses_wc_init, window.poses_wc.to(
                 out.poses_wc), pairs=pairs, reduction=red).float()

@@ -47,18 +47,21 @@ def plot_losses(log: PathLike, png: PathLike, smooth: int = 20, title: str = "")
     import matplotlib.pyplot as plt
 
     rows = read_log(log)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4))
     for ax, keys, phase in ((axes[0], ("loss_matcher",), "pretrain"),
                             (axes[1], ("loss_pose", "loss_match_hat"), "joint"),
-                            (axes[2], ("lambda", "grad_weight"), "joint")):
+                            (axes[2], ("lambda", "grad_weight"), "joint"),
+                            (axes[3], ("epe_init", "epe"), "joint")):
         for key in keys:
             xs, ys = _series(rows, key, phase)
             if xs:
                 line, = ax.plot(xs, ys, alpha=0.25)
                 ax.plot(xs, _smooth(ys, smooth), color=line.get_color(), label=key)
         ax.set_xlabel("step")
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
         ax.grid(alpha=0.3)
+    axes[3].set_title("GMM: end-point error before / after Δp (px)")
     axes[0].set_title("GIM pre-training (LoFTR losses)")
     axes[1].set_title("joint: eq. 10 pose, eq. 11 match")
     axes[1].set_yscale("log")

@@ -36,13 +36,13 @@ from .data import WindowSampler, make_validation_sequences
 from .model import WindowModel
 from .tap import TrendingAwarePenalty
 
-__all__ = ["Trainer", "LOG_COLUMNS", "load_model", "validate", "resolve_device",
+__all__ = ["Trainer", "LOG_COLUMNS", "load_model", "init_weights", "validate", "resolve_device",
            "lr_factor", "chain_windows", "spawn_local", "default_weights_path"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
 LOG_COLUMNS = ("step", "phase", "lr", "loss", "loss_pose", "loss_match_hat", "loss_match",
-               "grad_weight", "lambda_match", "lambda_pose", "lambda", "loss_matcher",
+               "grad_weight", "lambda_match", "lambda_pose", "lambda", "loss_matcher", "loss_epe",
                "pose_init", "epe_init", "epe", "pnp_ok", "num_matches", "grad_norm",
                "seconds", "val_ate", "val_ate_init")
 
@@ -171,6 +171,30 @@ def _sim3_ate(ate, gt, est) -> float:
         return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
 
 
+def init_weights(model: WindowModel, path: PathLike,
+                 device: Union[str, torch.device] = "cpu") -> List[str]:
+    """Load the network weights of checkpoint ``path`` into ``model`` (warm start). Keys
+    the checkpoint lacks are kept as initialised and returned; keys ``model`` does not
+    have, or of another shape, raise ValueError."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"init_from: no such file {str(path)!r}")
+    ck = torch.load(p, map_location=device, weights_only=True)
+    if not isinstance(ck, dict) or not isinstance(ck.get("model"), dict):
+        raise ValueError(f"init_from: {path} is not a mambavo training checkpoint")
+    own = model.state_dict()
+    state = ck["model"]
+    extra = sorted(set(state) - set(own))
+    if extra:
+        raise ValueError(f"init_from: {path} has parameters the model lacks: {extra[:5]}")
+    bad = [k for k, v in state.items() if tuple(v.shape) != tuple(own[k].shape)]
+    if bad:
+        raise ValueError(f"init_from: {path} has parameters of another shape: {bad[:5]}")
+    missing = sorted(set(own) - set(state))
+    model.load_state_dict(state, strict=False)
+    return missing
+
+
 def load_model(path: PathLike, device: Union[str, torch.device] = "cpu") -> WindowModel:
     """A :class:`WindowModel` from ``model.pt`` or ``last.pt`` (``weights_only=True``)."""
     ck = torch.load(Path(path), map_location=device, weights_only=True)
@@ -188,10 +212,14 @@ class Trainer:
 
     ``resume=True`` continues from ``out_dir/last.pt`` when it exists (same results as an
     uninterrupted run: windows and RANSAC seeds are functions of the step).
+    ``init_from``: a ``model.pt``/``last.pt`` whose network weights start this run (warm
+    start; the optimiser and the step start fresh). Parameters the checkpoint lacks keep
+    their initialisation (listed in :attr:`init_missing`); a shape mismatch is an error.
+    Ignored when ``resume`` finds ``last.pt``.
     """
 
     def __init__(self, cfg: TrainConfig, out_dir: PathLike, *, resume: bool = False,
-                 progress: bool = True):
+                 progress: bool = True, init_from: Optional[PathLike] = None):
         if not isinstance(cfg, TrainConfig):
             raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
         cfg.validate()
@@ -217,7 +245,12 @@ class Trainer:
         else:
             self.net = self.model
         o = cfg.optim
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=o.lr,
+        named = list(self.model.named_parameters())
+        groups = [{"params": [p for n, p in named if not n.startswith("gim.matcher.")],
+                   "name": "rest"},
+                  {"params": [p for n, p in named if n.startswith("gim.matcher.")],
+                   "name": "matcher"}]
+        self.optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=o.lr,
                                            betas=tuple(o.betas), weight_decay=o.weight_decay)
         self.tap = TrendingAwarePenalty.from_config(
             cfg.tap, _all_reduce_mean if self.distributed else None)
@@ -228,8 +261,11 @@ class Trainer:
         self.history: List[Dict[str, float]] = []
         if self.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
+        self.init_missing: List[str] = []
         if resume and (self.out / "last.pt").is_file():
             self.load_checkpoint(self.out / "last.pt")
+        elif init_from is not None:
+            self.init_missing = init_weights(self.model, init_from, self.device)
         if self.is_main:
             self._init_log()
 
@@ -284,9 +320,11 @@ class Trainer:
         step = self.step
         t0 = time.perf_counter()
         lr = cfg.optim.lr * lr_factor(step, cfg)
-        for g in self.optimizer.param_groups:
-            g["lr"] = lr
         phase = "pretrain" if step < cfg.pretrain_steps else "joint"
+        for g in self.optimizer.param_groups:
+            scale = (cfg.optim.matcher_lr_scale
+                     if phase == "joint" and g.get("name") == "matcher" else 1.0)
+            g["lr"] = lr * scale
         window = self.sampler.sample(step).to(self.device)
         self.model.train()
         losses = self.net(window, phase, cfg.loss, seed=cfg.seed * 1_000_003 + step)
@@ -302,6 +340,14 @@ class Trainer:
                 total = total + cfg.loss.matcher_weight * losses["matcher"]
                 row["loss_matcher"] = float(losses["matcher"].detach())
                 row["loss"] = float(row["loss"]) + cfg.loss.matcher_weight * row["loss_matcher"]
+            if "w_anchor" in losses:
+                total = total + cfg.loss.weight_anchor * losses["w_anchor"]
+                row["loss"] = float(row["loss"]) + cfg.loss.weight_anchor * float(
+                    losses["w_anchor"].detach())
+            if "epe_loss" in losses:
+                total = total + cfg.loss.epe_weight * losses["epe_loss"]
+                row["loss_epe"] = float(losses["epe_loss"].detach())
+                row["loss"] = float(row["loss"]) + cfg.loss.epe_weight * row["loss_epe"]
         for key in ("pose_init", "epe_init", "epe", "pnp_ok", "num_matches"):
             if key in losses:
                 row[key] = float(losses[key])
