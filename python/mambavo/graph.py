@@ -643,11 +643,23 @@ class PointFrameGraph:
             X[ok] = self.world_points(kf.slots[ok])
         self.on_evict(kf, X)
 
-    def reset(self) -> None:
-        """Drops the window for a re-initialisation (history and exported points kept)."""
+    def notify_window(self) -> None:
+        """Calls ``on_evict`` for every window keyframe (oldest first) without evicting it:
+        hands the live window to the loop closer at the end of a run."""
         if self.on_evict is not None:
             for f in self.window_frames:
                 self._notify_evict(self.keyframes[f])
+
+    def scale_depths(self, scale: float) -> None:
+        """Multiplies every point's depth by ``scale`` (inverse depths divided): the depth
+        part of a Sim(3) correction of the window."""
+        n = self._n
+        self.inv_depth[:n] = self.inv_depth[:n] / float(scale)
+        self._world_dirty = True
+
+    def reset(self) -> None:
+        """Drops the window for a re-initialisation (history and exported points kept)."""
+        self.notify_window()
         n = self._n
         live = np.arange(n)[self.has_point]
         if len(live):

@@ -440,10 +440,7 @@ class Odometry:
             else:
                 hrec.T_cw = orthonormalise(T_cw)
         if window:
-            s_tail = float(corr.tail[7])
-            n = g._n
-            g.inv_depth[:n] = g.inv_depth[:n] / s_tail
-            g._world_dirty = True
+            g.scale_depths(float(corr.tail[7]))
         for f in self._frames:
             if f.kind == "relative" and f.T_rel is not None and f.ref in sigma:
                 f.T_rel = f.T_rel.copy()
@@ -514,8 +511,7 @@ class Odometry:
         window's keyframes are handed to the loop closer too, its queue is drained and the
         last correction is applied first."""
         if self._closer is not None and self.graph is not None:
-            for f in self.graph.window_frames:
-                self.graph._notify_evict(self.graph.keyframes[f])
+            self.graph.notify_window()
             self._closer.flush()
             corr = self._closer.poll()
             if corr is not None:
