@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field, fields, is_dataclass
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 __all__ = [
     "Config", "FrontendConfig", "InitConfig", "TrackingConfig", "KeyframeConfig",
@@ -226,6 +226,55 @@ class BAConfig:
         _check(self.n_fixed in (1, 2), "ba.n_fixed", "1 or 2", self.n_fixed)
 
 
+def merge_overrides(obj: Any, overrides: Mapping[str, Any], sections: Mapping[str, type],
+                    what: str, *, shorthands: Optional[Mapping[str, str]] = None,
+                    coerce: Optional[Callable[[str, Dict[str, Any]], Dict[str, Any]]] = None
+                    ) -> Dict[str, Any]:
+    """The fields of the dataclass ``obj`` (sections copied) with ``overrides`` applied: a
+    top-level field, a whole section (an instance or a mapping of its fields), a section
+    given by a string (``shorthands[section]`` names the field it sets, e.g. ``frontend=
+    "orb"``) or ``section__field=value``. ``coerce(section, changes)`` may convert values
+    before they are set. Unknown names raise ``ValueError`` naming them (``what`` says
+    which configuration). Shared by :class:`Config` and the training configuration."""
+    shorthands = shorthands or {}
+    values = {f.name: getattr(obj, f.name) for f in fields(obj)}
+    values = {k: (dataclasses.replace(v) if is_dataclass(v) else v) for k, v in values.items()}
+    nested: Dict[str, Dict[str, Any]] = {}
+    for key, value in overrides.items():
+        if "__" in key:
+            section, sub = key.split("__", 1)
+            if section not in sections:
+                raise ValueError(f"unknown {what} section {section!r} in {key!r}; "
+                                 f"expected one of {tuple(sections)}")
+            nested.setdefault(section, {})[sub] = value
+        elif key in sections:
+            cls_ = sections[key]
+            if isinstance(value, cls_):
+                values[key] = dataclasses.replace(value)
+            elif key in shorthands and isinstance(value, str):
+                nested.setdefault(key, {})[shorthands[key]] = value
+            elif isinstance(value, Mapping):
+                nested.setdefault(key, {}).update(value)
+            else:
+                raise ValueError(f"{what} {key}: expected a {cls_.__name__} or a mapping "
+                                 f"of its fields, got {value!r}")
+        elif key in values:
+            values[key] = value
+        else:
+            raise ValueError(f"unknown {what} option {key!r}; expected one of "
+                             f"{tuple(values)} or section__field")
+    for section, changes in nested.items():
+        names = {f.name for f in fields(sections[section])}
+        for sub in changes:
+            if sub not in names:
+                raise ValueError(f"unknown option {section}.{sub}; {section} has "
+                                 f"{tuple(sorted(names))}")
+        if coerce is not None:
+            changes = coerce(section, changes)
+        values[section] = dataclasses.replace(values[section], **changes)
+    return values
+
+
 _SECTIONS: Dict[str, type] = {
     "frontend": FrontendConfig,
     "init": InitConfig,
@@ -281,41 +330,8 @@ class Config:
 
     def replace(self, **overrides: Any) -> "Config":
         """A copy with ``overrides`` applied (same rules as :meth:`from_preset`)."""
-        values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values = {k: (dataclasses.replace(v) if is_dataclass(v) else v)
-                  for k, v in values.items()}
-        nested: Dict[str, Dict[str, Any]] = {}
-        for key, value in overrides.items():
-            if "__" in key:
-                section, sub = key.split("__", 1)
-                if section not in _SECTIONS:
-                    raise ValueError(f"unknown config section {section!r} in {key!r}; "
-                                     f"expected one of {tuple(_SECTIONS)}")
-                nested.setdefault(section, {})[sub] = value
-            elif key in _SECTIONS:
-                cls_ = _SECTIONS[key]
-                if isinstance(value, cls_):
-                    values[key] = dataclasses.replace(value)
-                elif key == "frontend" and isinstance(value, str):
-                    nested.setdefault("frontend", {})["name"] = value
-                elif isinstance(value, Mapping):
-                    nested.setdefault(key, {}).update(value)
-                else:
-                    raise ValueError(f"config {key}: expected a {cls_.__name__} or a mapping "
-                                     f"of its fields, got {value!r}")
-            elif key in values:
-                values[key] = value
-            else:
-                raise ValueError(f"unknown config option {key!r}; expected one of "
-                                 f"{tuple(values)} or section__field")
-        for section, changes in nested.items():
-            names = {f.name for f in fields(_SECTIONS[section])}
-            for sub in changes:
-                if sub not in names:
-                    raise ValueError(f"unknown option {section}.{sub}; {section} has "
-                                     f"{tuple(sorted(names))}")
-            values[section] = dataclasses.replace(values[section], **changes)
-        return Config(**values)
+        return Config(**merge_overrides(self, overrides, _SECTIONS, "config",
+                                        shorthands={"frontend": "name"}))
 
     # --- conversion -----------------------------------------------------------------------
     def to_dict(self) -> Dict[str, Any]:

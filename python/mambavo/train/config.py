@@ -16,8 +16,10 @@ sizes and window, for a GPU).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional, Tuple
+
+from ..config import merge_overrides
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "LossConfig", "TAPConfig",
            "OptimConfig", "PRESETS", "preset_names"]
@@ -218,6 +220,13 @@ _SECTIONS = {"data": DataConfig, "model": ModelConfig, "loss": LossConfig, "tap"
              "optim": OptimConfig}
 
 
+def _coerce(section: str, changes: Dict[str, Any]) -> Dict[str, Any]:
+    """JSON and the command line give lists where the optimiser wants a tuple."""
+    if section == "optim" and "betas" in changes:
+        return dict(changes, betas=tuple(changes["betas"]))
+    return changes
+
+
 @dataclass
 class TrainConfig:
     """The whole training configuration. Build it with :meth:`from_preset`.
@@ -281,40 +290,8 @@ class TrainConfig:
     def replace(self, **overrides: Any) -> "TrainConfig":
         """A copy with ``overrides``: a top-level field, a section (instance or mapping of
         its fields) or ``section__field=value``."""
-        values = {f.name: getattr(self, f.name) for f in fields(self)}
-        values = {k: (dataclasses.replace(v) if is_dataclass(v) else v)
-                  for k, v in values.items()}
-        nested: Dict[str, Dict[str, Any]] = {}
-        for key, value in overrides.items():
-            if "__" in key:
-                section, sub = key.split("__", 1)
-                if section not in _SECTIONS:
-                    raise ValueError(f"unknown train config section {section!r} in {key!r}; "
-                                     f"expected one of {tuple(_SECTIONS)}")
-                nested.setdefault(section, {})[sub] = value
-            elif key in _SECTIONS:
-                if isinstance(value, _SECTIONS[key]):
-                    values[key] = dataclasses.replace(value)
-                elif isinstance(value, Mapping):
-                    nested.setdefault(key, {}).update(value)
-                else:
-                    raise ValueError(f"train config {key}: expected a "
-                                     f"{_SECTIONS[key].__name__} or a mapping, got {value!r}")
-            elif key in values:
-                values[key] = value
-            else:
-                raise ValueError(f"unknown train config option {key!r}; expected one of "
-                                 f"{tuple(values)} or section__field")
-        for section, changes in nested.items():
-            names = {f.name for f in fields(_SECTIONS[section])}
-            for sub in changes:
-                if sub not in names:
-                    raise ValueError(f"unknown option {section}.{sub}; {section} has "
-                                     f"{tuple(sorted(names))}")
-            if section == "optim" and "betas" in changes:
-                changes = dict(changes, betas=tuple(changes["betas"]))
-            values[section] = dataclasses.replace(values[section], **changes)
-        return TrainConfig(**values)
+        return TrainConfig(**merge_overrides(self, overrides, _SECTIONS, "train config",
+                                             coerce=_coerce))
 
     def to_dict(self) -> Dict[str, Any]:
         """Plain nested mapping of str/int/float/bool/None/list/dict (JSON and
