@@ -296,9 +296,9 @@ class Config:
     mapping: MappingConfig = field(default_factory=MappingConfig)
     ba: BAConfig = field(default_factory=BAConfig)
     #: ``none`` (robust BA with the matcher's weights) or ``gmm`` (the Geometric Mamba
-    #: Module's refinement; needs the networks).
+    #: Module's refinement with the shipped or ``frontend.weights`` checkpoint).
     refine: str = "none"
-    #: MambaVO++ loop closure (not implemented yet).
+    #: MambaVO++ loop closure (``mambavo.loop.LoopCloser`` in a background thread).
     loop_closure: bool = False
     #: Seed of every random choice (RANSAC): same input and seed, same output.
     seed: int = 0

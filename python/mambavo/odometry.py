@@ -380,12 +380,12 @@ class Odometry:
     def _keep_keyframe_grays(self) -> None:
         """Grey images of the window keyframes (the GMM refiner's reference images, the
         loop closer's input when they leave the window)."""
-        window = self.graph.window_frames if self.graph is not None else []
+        window = set(self.graph.window_frames) if self.graph is not None else set()
         for f in window:
             if f not in self._kf_gray and f in self._recent_gray:
                 self._kf_gray[f] = self._recent_gray[f]
         if self._closer is None:      # nobody else takes them when they leave
-            for f in [f for f in self._kf_gray if f not in set(window)]:
+            for f in [f for f in self._kf_gray if f not in window]:
                 del self._kf_gray[f]
 
     def _refine_observations(self, obs: Observations, gray: np.ndarray) -> Observations:
@@ -431,10 +431,7 @@ class Odometry:
         sigma: Dict[int, float] = {}
         window = set(g.window_frames)
         for f, hrec in g.history.items():
-            index = None if f in window else f
-            pose7, s = corr.apply_to_pose(invert(hrec.T_cw), index)
-            T_cw = invert(from_pose7(pose7))
-            sigma[f] = s
+            T_cw, sigma[f] = self._correct_T_cw(corr, hrec.T_cw, None if f in window else f)
             if f in window:
                 g.set_pose(f, T_cw)
             else:
@@ -445,18 +442,21 @@ class Odometry:
             if f.kind == "relative" and f.T_rel is not None and f.ref in sigma:
                 f.T_rel = f.T_rel.copy()
                 f.T_rel[:3, 3] *= sigma[f.ref]
-        self._last_placed = [(i, self._correct_T_cw(corr, T)) for i, T in self._last_placed]
+        self._last_placed = [(i, self._correct_T_cw(corr, T)[0]) for i, T in self._last_placed]
         if self._matcher_T is not None:
-            self._matcher_T = self._correct_T_cw(corr, self._matcher_T)
+            self._matcher_T = self._correct_T_cw(corr, self._matcher_T)[0]
         if self._anchor is not None:
-            self._anchor = self._correct_T_cw(corr, self._anchor)
+            self._anchor = self._correct_T_cw(corr, self._anchor)[0]
         self._stats["loop_corrections"] = self._stats.get("loop_corrections", 0) + 1
         self._stats["loops"] = len(corr.loops)
 
     @staticmethod
-    def _correct_T_cw(corr, T_cw: np.ndarray) -> np.ndarray:
-        pose7, _ = corr.apply_to_pose(invert(T_cw), None)
-        return invert(from_pose7(pose7))
+    def _correct_T_cw(corr, T_cw: np.ndarray, index: Optional[int] = None
+                      ) -> Tuple[np.ndarray, float]:
+        """(corrected T_cw, scale σ) under keyframe ``index``'s correction (None: the
+        tail, for anything newer than the closer's graph)."""
+        pose7, sigma = corr.apply_to_pose(invert(T_cw), index)
+        return invert(from_pose7(pose7)), sigma
 
     @property
     def loop_closer(self):

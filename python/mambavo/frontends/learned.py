@@ -42,57 +42,37 @@ SNAP_PX = 6.0
 
 def default_weights_path() -> Optional[Path]:
     """The shipped default checkpoint (``mambavo/weights/default.pt``), if installed."""
-    p = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
+    from ..train.trainer import default_weights_path as shipped
+
+    p = shipped()
     return p if p.is_file() else None
-
-
-def _gim_state(blob) -> Tuple[Optional[dict], dict]:
-    """(net config dict or None, GIM state dict) from a checkpoint's loaded object."""
-    if not isinstance(blob, dict):
-        raise ValueError("checkpoint: expected a dict of state dicts")
-    cfg = blob.get("net_config")
-    for key in ("gim", "model_gim"):
-        if isinstance(blob.get(key), dict):
-            return cfg, blob[key]
-    model = blob.get("model", blob)
-    if isinstance(model, dict):
-        sub = {k[len("gim."):]: v for k, v in model.items() if isinstance(k, str)
-               and k.startswith("gim.")}
-        if sub:
-            return cfg, sub
-    raise ValueError("checkpoint: no GIM weights found (expected a 'gim' state dict or "
-                     "'gim.'-prefixed keys under 'model')")
 
 
 def load_gim(weights: Optional[str], preset: str = "default", device: str = "cpu",
              match_threshold: Optional[float] = None):
-    """(GIM module in eval mode, whether trained weights were loaded); ``match_threshold``
-    replaces the matcher's coarse confidence threshold."""
+    """(GIM module in eval mode, whether trained weights were loaded): the GIM of a
+    ``mambavo train`` checkpoint (:func:`mambavo.train.trainer.load_model`), else an
+    untrained one of ``preset``; ``match_threshold`` replaces the matcher's coarse
+    confidence threshold."""
     from dataclasses import replace
 
     import torch
 
     from ..nets.config import get_config
     from ..nets.gim import GIM
+    from ..train.trainer import load_model
 
-    path = Path(weights) if weights else default_weights_path()
     if weights and not Path(weights).is_file():
         raise ValueError(f"frontend.weights: no such file {weights!r}")
-    cfg = get_config(preset)
-    trained = False
-    state = None
+    path = Path(weights) if weights else default_weights_path()
     if path is not None:
-        blob = torch.load(str(path), map_location="cpu", weights_only=True)
-        net_cfg, state = _gim_state(blob)
-        if isinstance(net_cfg, dict) and net_cfg.get("name") in ("default", "paper"):
-            cfg = get_config(net_cfg["name"])
+        gim, trained = load_model(path, "cpu").gim, True
+    else:
+        torch.manual_seed(0)  # deterministic untrained weights
+        gim, trained = GIM(get_config(preset)), False
     if match_threshold is not None:
-        cfg = replace(cfg, matcher=replace(cfg.matcher, threshold=float(match_threshold)))
-    torch.manual_seed(0)  # deterministic untrained weights
-    gim = GIM(cfg)
-    if state is not None:
-        gim.load_state_dict(state)
-        trained = True
+        m = gim.matcher
+        m.cfg = replace(m.cfg, threshold=float(match_threshold))
     gim.eval().to(device)
     return gim, trained
 
@@ -112,6 +92,9 @@ class LearnedMatcher:
             warnings.warn("frontend 'learned': no trained weights found (frontend.weights "
                           "and mambavo/weights/default.pt); the matcher is untrained and "
                           "its matches are noise", UserWarning, stacklevel=3)
+        import cv2
+
+        self._nearest = cv2.BFMatcher(cv2.NORM_L2)
         self._next_id = 0
         self._work_hw: Optional[Tuple[int, int]] = None
         self.reset()
@@ -215,14 +198,11 @@ class LearnedMatcher:
         empty = (np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0))
         if not len(p_r):
             return empty
-        import cv2
-
         s = max(self._scale)
         radius = SNAP_PX * s
-        # Nearest match per anchor (brute force on a coarse hash would be faster; the
-        # FLANN-free cv2 brute-force matcher is exact and fast enough for ~1e3 x 1e4).
-        bf = cv2.BFMatcher(cv2.NORM_L2)
-        nn = bf.match(self._ref_uv.astype(np.float32), p_r.astype(np.float32))
+        # Nearest match per anchor: cv2's brute-force matcher is exact and fast enough for
+        # ~1e3 anchors x ~1e3 matches.
+        nn = self._nearest.match(self._ref_uv.astype(np.float32), p_r.astype(np.float32))
         a = np.array([x.queryIdx for x in nn], np.int64)
         b = np.array([x.trainIdx for x in nn], np.int64)
         d = np.array([x.distance for x in nn])
