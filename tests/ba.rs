@@ -198,3 +198,40 @@ fn nielsen_damping_converges_to_the_same_cost() {
     assert_eq!(n.status, Status::Converged);
     assert!((m.final_cost - n.final_cost).abs() <= 1e-8 * m.final_cost, "{} vs {}", m.final_cost, n.final_cost);
 }
+
+#[test]
+fn pooled_buffers_do_not_change_results() {
+    // The solver reuses buffers between solves (`ba::workspace`): a solve right after solves of
+    // other sizes, sparsity patterns and point models must give bit for bit what it gives
+    // right after itself.
+    let (_, small) = synthetic::window(6, 40, 1, 1.0, 0.1, 21);
+    let (_, large) = synthetic::window(12, 96, 2, 1.0, 0.0, 22);
+    let small_world = synthetic::to_world(&small);
+    let large_world = synthetic::to_world(&large);
+    // Sparse visibility solved densely: Ẽ has entries that must stay zero.
+    let (_, sparse_a) = global(12, 400, 23);
+    let (_, sparse_b) = global(13, 380, 24);
+    let opts = Options { max_iterations: 6, linear_solver: LinearSolver::Dense, ..Default::default() };
+    let solve = |p: &Problem| ba::solve(p, &opts).unwrap();
+    for p in [&small, &small_world, &sparse_a] {
+        solve(p);
+        let reference = solve(p);
+        for other in [&large, &large_world, &small_world, &sparse_b, &small] {
+            solve(other);
+            let b = solve(p);
+            assert_eq!(reference.iterations, b.iterations);
+            assert_eq!(reference.final_cost.to_bits(), b.final_cost.to_bits());
+            assert_eq!(reference.residuals, b.residuals);
+            for (x, y) in reference.poses.iter().zip(&b.poses) {
+                assert_eq!(x.matrix(), y.matrix());
+            }
+            match (&reference.points, &b.points) {
+                (Points::World(x), Points::World(y)) => assert_eq!(x, y),
+                (Points::InverseDepth { inverse_depth: x, .. }, Points::InverseDepth { inverse_depth: y, .. }) => {
+                    assert_eq!(x, y)
+                }
+                _ => panic!("point model changed"),
+            }
+        }
+    }
+}

@@ -6,6 +6,7 @@ pub mod linearize;
 pub mod problem;
 pub mod schur;
 pub mod synthetic;
+pub mod workspace;
 
 pub use problem::{Edge, EdgeJacobians, LinearSolver, Options, Points, Problem, Solution, Status};
 
@@ -15,7 +16,8 @@ use crate::lie::SE3;
 use linear::{use_dense, SparseSystem};
 use linearize::EdgeLin;
 use nalgebra::{SVector, Vector3, Vector6};
-use schur::{model_terms, Context, DenseStep, Linearization, SparseStep, Structure};
+use schur::{model_terms, Context, DenseStep, SparseStep, Structure};
+use workspace::Workspace;
 
 /// Absolute damping added to every diagonal entry: keeps S positive definite for poses and
 /// points without active edges (their update is then exactly zero).
@@ -48,11 +50,18 @@ pub fn solve_with(problem: &Problem, opts: &Options, damping: Damping) -> Result
     if opts.max_iterations > 10_000 {
         return Err(Error::invalid("max_iterations", "at most 10000"));
     }
-    // One hop into the rayon pool for the whole solve, instead of one per parallel step.
-    rayon::scope(|_| match problem.points {
+    let solve = || match problem.points {
         Points::InverseDepth { .. } => run::<1>(problem, opts, damping),
         Points::World(_) => run::<3>(problem, opts, damping),
-    })
+    };
+    if schur::runs_parallel(problem.edges.len()) {
+        // One hop into the rayon pool for the whole solve, instead of one per parallel step.
+        rayon::scope(|_| solve())
+    } else {
+        // Serial solves stay on the caller's thread (and its caches: the binding has just
+        // written the problem there).
+        solve()
+    }
 }
 
 fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
@@ -69,8 +78,8 @@ fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
         .collect()
 }
 
-enum Reduced<const D: usize> {
-    Dense(Box<DenseStep<D>>),
+enum Reduced<'a, const D: usize> {
+    Dense(&'a mut DenseStep<D>),
     Sparse(Box<(SparseStep<D>, SparseSystem)>),
 }
 
@@ -119,7 +128,8 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
     };
     let ctx = Context { st: &st, problem, opts, host, pixel };
     let mut poses = problem.poses.clone();
-    let mut lin = Linearization::<D>::new(&st);
+    let mut ws = Workspace::<D>::take(&st, use_dense(&st, opts.linear_solver));
+    let Workspace { lin, cand: cand_lin, dense } = &mut ws;
     lin.compute(&ctx, &poses, &x);
     let initial_cost = lin.cost;
     let mut cost = initial_cost;
@@ -131,28 +141,28 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
     let mut reduced = if nothing_to_do {
         status = Status::Degenerate;
         None
-    } else if use_dense(&st, opts.linear_solver) {
-        Some(Reduced::Dense(Box::new(DenseStep::<D>::new(&st))))
+    } else if let Some(d) = dense.as_mut() {
+        Some(Reduced::Dense(d))
     } else {
         let sys = SparseSystem::new(&st).ok_or_else(|| {
             Error::Numerical("symbolic factorisation of the reduced camera system failed".into())
         })?;
         Some(Reduced::Sparse(Box::new((SparseStep::<D>::new(&st), sys))))
     };
-    let mut cand = reduced.as_ref().map(|_| (Linearization::<D>::new(&st), poses.clone(), x.clone()));
+    let mut cand = reduced.as_ref().map(|_| (poses.clone(), x.clone()));
     let mut dpose = vec![0.0; 6 * st.n_free];
     let mut dpoint = vec![SVector::<f64, D>::zeros(); x.len()];
 
-    while let (Some(red), Some((cand_lin, cand_poses, cand_x))) = (reduced.as_mut(), cand.as_mut()) {
+    while let (Some(red), Some((cand_poses, cand_x))) = (reduced.as_mut(), cand.as_mut()) {
         if iterations >= opts.max_iterations {
             break;
         }
         iterations += 1;
         let solved = match red {
-            Reduced::Dense(d) => d.solve(&st, &lin, lambda.lambda, ABSOLUTE_DAMPING, &mut dpose),
+            Reduced::Dense(d) => d.solve(&st, lin, lambda.lambda, ABSOLUTE_DAMPING, &mut dpose),
             Reduced::Sparse(b) => {
                 let (step, sys) = &mut **b;
-                step.reduce(&st, &lin, lambda.lambda, ABSOLUTE_DAMPING);
+                step.reduce(&st, lin, lambda.lambda, ABSOLUTE_DAMPING);
                 sys.solve(&step.columns, &step.rhs, &mut dpose)
             }
         };
@@ -164,8 +174,8 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             continue;
         }
         match red {
-            Reduced::Dense(d) => d.back_substitute(&st, &lin, &dpose, &mut dpoint),
-            Reduced::Sparse(b) => b.0.back_substitute(&st, &lin, &dpose, &mut dpoint),
+            Reduced::Dense(d) => d.back_substitute(&st, lin, &dpose, &mut dpoint),
+            Reduced::Sparse(b) => b.0.back_substitute(&st, lin, &dpose, &mut dpoint),
         }
         let step2: f64 = dpose.iter().map(|v| v * v).sum::<f64>()
             + dpoint.iter().map(|d| d.norm_squared()).sum::<f64>();
@@ -181,7 +191,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         if new_cost.is_finite() && new_cost <= cost {
             let decrease = cost - new_cost;
             let gain_ratio = if damping == Damping::Nielsen {
-                let (gd, dd) = model_terms(&lin, &st, lambda.lambda, ABSOLUTE_DAMPING, &dpose, &dpoint);
+                let (gd, dd) = model_terms(lin, &st, lambda.lambda, ABSOLUTE_DAMPING, &dpose, &dpoint);
                 let predicted = 0.5 * (dd - gd);
                 if predicted > 0.0 { decrease / predicted } else { f64::NAN }
             } else {
@@ -189,7 +199,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             };
             std::mem::swap(&mut poses, cand_poses);
             std::mem::swap(&mut x, cand_x);
-            std::mem::swap(&mut lin, cand_lin);
+            std::mem::swap(lin, cand_lin);
             lambda.accept(gain_ratio);
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
             cost = new_cost;
@@ -219,6 +229,8 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         active[e] = lin.active[pe];
         robust_weight[e] = lin.robust[pe];
     }
+    drop(reduced);
+    ws.give_back();
     let jacobians = opts.return_jacobians.then(|| {
         let lins = linearize::linearize_all(&poses, problem, &points, &st, opts);
         let rel = linearize::pair_adjoints(&poses, &points, &st);

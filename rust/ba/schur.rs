@@ -32,6 +32,11 @@ pub type Block = SMatrix<f64, 6, 6>;
 
 /// Edges below which the per-point passes run serially.
 pub const PARALLEL_MIN_EDGES: usize = 20_000;
+/// Whether a problem with this many edges runs its per-point passes on the rayon pool.
+pub fn runs_parallel(n_edges: usize) -> bool {
+    n_edges >= PARALLEL_MIN_EDGES && rayon::current_num_threads() > 1
+}
+
 /// Target number of edges per chunk of points (fixes the summation order).
 const CHUNK_EDGES: usize = 2048;
 const NONE: u32 = u32::MAX;
@@ -200,7 +205,7 @@ impl Structure {
             pairs,
             edge_pair,
             chunks,
-            parallel: edges.len() >= PARALLEL_MIN_EDGES && rayon::current_num_threads() > 1,
+            parallel: runs_parallel(edges.len()),
         }
     }
 
@@ -305,22 +310,63 @@ pub struct Context<'a> {
 
 impl<const D: usize> Linearization<D> {
     pub fn new(st: &Structure) -> Self {
-        let n_pe = st.point_edges.items.len();
-        let n_pts = st.point_edges.rows();
-        Linearization {
-            c: vec![SMatrix::zeros(); n_pts],
-            g: vec![SVector::zeros(); n_pts],
-            e: vec![SMatrix::zeros(); st.point_slots.items.len()],
-            residual: vec![Vector2::zeros(); n_pe],
-            robust: vec![0.0; n_pe],
-            active: vec![false; n_pe],
-            partial: st.chunks.iter().map(|_| (vec![([0.0; 21], Vector6::zeros()); st.pairs.len()], 0.0, 0)).collect(),
-            b: vec![Block::zeros(); st.column_rows.items.len()],
-            gp: vec![0.0; 6 * st.n_free],
-            rel: vec![RelativePose { rotation: Default::default(), translation: Vector3::zeros(), adjoint: Block::zeros() }; st.pairs.len()],
+        let mut lin = Linearization {
+            c: Vec::new(),
+            g: Vec::new(),
+            e: Vec::new(),
+            residual: Vec::new(),
+            robust: Vec::new(),
+            active: Vec::new(),
+            partial: Vec::new(),
+            b: Vec::new(),
+            gp: Vec::new(),
+            rel: Vec::new(),
             cost: 0.0,
             n_active: 0,
+        };
+        lin.reset(st);
+        lin
+    }
+
+    /// Sizes every buffer for `st`, reusing the allocations (`compute` overwrites them all).
+    pub fn reset(&mut self, st: &Structure) {
+        fn fit<T: Clone>(v: &mut Vec<T>, n: usize, fill: T) {
+            v.clear();
+            v.resize(n, fill);
         }
+        let n_pe = st.point_edges.items.len();
+        let n_pts = st.point_edges.rows();
+        fit(&mut self.c, n_pts, SMatrix::zeros());
+        fit(&mut self.g, n_pts, SVector::zeros());
+        fit(&mut self.e, st.point_slots.items.len(), SMatrix::zeros());
+        fit(&mut self.residual, n_pe, Vector2::zeros());
+        fit(&mut self.robust, n_pe, 0.0);
+        fit(&mut self.active, n_pe, false);
+        self.partial.resize_with(st.chunks.len(), || (Vec::new(), 0.0, 0));
+        for part in &mut self.partial {
+            fit(&mut part.0, st.pairs.len(), ([0.0; 21], Vector6::zeros()));
+        }
+        fit(&mut self.b, st.column_rows.items.len(), Block::zeros());
+        fit(&mut self.gp, 6 * st.n_free, 0.0);
+        let identity = RelativePose { rotation: Default::default(), translation: Vector3::zeros(), adjoint: Block::zeros() };
+        fit(&mut self.rel, st.pairs.len(), identity);
+        self.cost = 0.0;
+        self.n_active = 0;
+    }
+
+    /// Bytes held by the buffers.
+    pub fn heap_bytes(&self) -> usize {
+        use std::mem::size_of_val;
+        size_of_val(self.c.as_slice())
+            + size_of_val(self.g.as_slice())
+            + size_of_val(self.e.as_slice())
+            + size_of_val(self.residual.as_slice())
+            + size_of_val(self.robust.as_slice())
+            + size_of_val(self.active.as_slice())
+            + self.partial.iter().map(|p| size_of_val(p.0.as_slice())).sum::<usize>()
+            + size_of_val(self.b.as_slice())
+            + size_of_val(self.gp.as_slice())
+            + size_of_val(self.rel.as_slice())
     }
 
     /// Linearises every edge at (`poses`, `x`) and accumulates the normal equations.
@@ -571,21 +617,41 @@ pub struct DenseStep<const D: usize> {
 
 impl<const D: usize> DenseStep<D> {
     pub fn new(st: &Structure) -> Self {
+        let mut step = DenseStep {
+            n: 0,
+            s: Vec::new(),
+            et: Vec::new(),
+            h: Vec::new(),
+            linv: Vec::new(),
+            v: Vec::new(),
+            stack: MemBuffer::new(StackReq::EMPTY),
+        };
+        step.reset(st);
+        step
+    }
+
+    /// Sizes the buffers for `st`, reusing the allocations; Ẽ is zeroed (`solve` writes only
+    /// the points' slots).
+    pub fn reset(&mut self, st: &Structure) {
         let n = 6 * st.n_free;
         let m = st.point_edges.rows();
         let req = StackReq::any_of(&[
             llt::factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default()),
             llt::solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq),
         ]);
-        DenseStep {
-            n,
-            s: vec![0.0; n * n],
-            et: vec![0.0; n * D * m],
-            h: vec![0.0; D * m],
-            linv: vec![SMatrix::zeros(); m],
-            v: vec![0.0; n],
-            stack: MemBuffer::new(req),
+        self.n = n;
+        for (v, len) in [(&mut self.s, n * n), (&mut self.et, n * D * m), (&mut self.h, D * m), (&mut self.v, n)] {
+            v.clear();
+            v.resize(len, 0.0);
         }
+        self.linv.clear();
+        self.linv.resize(m, SMatrix::zeros());
+        self.stack = MemBuffer::new(req);
+    }
+
+    /// Bytes held by the buffers.
+    pub fn heap_bytes(&self) -> usize {
+        8 * (self.s.len() + self.et.len() + self.h.len() + self.v.len()) + std::mem::size_of_val(self.linv.as_slice())
     }
 
     /// Solves the damped system; returns `Some(δp)` into `dpose`, or `None` when S is not
