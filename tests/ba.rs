@@ -235,3 +235,62 @@ fn pooled_buffers_do_not_change_results() {
         }
     }
 }
+
+#[test]
+fn depth_priors_pin_inverse_depths_and_weight_zero_changes_nothing() {
+    use mambavo_core::ba::DepthPrior;
+    let (gt, start) = synthetic::window(8, 60, 2, 1.0, 0.0, 31);
+    let truth = depths(&gt.points);
+    let opts = Options { max_iterations: 30, ..Default::default() };
+    let free = ba::solve(&start, &opts).unwrap();
+    // Weight 0 everywhere: bit for bit the solve without priors.
+    let mut zero = start.clone();
+    zero.depth_prior = truth.iter().map(|&z| DepthPrior { inverse_depth: z, weight: 0.0 }).collect();
+    let same = ba::solve(&zero, &opts).unwrap();
+    assert_eq!(free.final_cost.to_bits(), same.final_cost.to_bits());
+    assert_eq!(depths(&free.points), depths(&same.points));
+    // Strong priors at the true inverse depths: the solution keeps them and the poses are
+    // at least as good as without.
+    let mut pinned = start.clone();
+    pinned.depth_prior = truth.iter().map(|&z| DepthPrior { inverse_depth: z, weight: 1e10 }).collect();
+    let sol = ba::solve(&pinned, &opts).unwrap();
+    let worst = depths(&sol.points).iter().zip(&truth).map(|(a, b)| ((a - b) / b).abs()).fold(0.0, f64::max);
+    assert!(worst < 1e-4, "prior not kept: {worst}");
+    let free_err = depths(&free.points).iter().zip(&truth).map(|(a, b)| ((a - b) / b).abs()).fold(0.0, f64::max);
+    assert!(free_err > 10.0 * worst);
+    let (_, t_free) = pose_errors(&free.poses, &gt.poses);
+    let (_, t_pinned) = pose_errors(&sol.poses, &gt.poses);
+    assert!(t_pinned <= t_free * 1.05, "pinned {t_pinned} vs free {t_free}");
+    // The prior is part of the cost: ½ w (ρ − ρ₀)² at the start.
+    let mut one = start.clone();
+    let mut prior: Vec<DepthPrior> = truth.iter().map(|&z| DepthPrior { inverse_depth: z, weight: 0.0 }).collect();
+    prior[0] = DepthPrior { inverse_depth: truth[0], weight: 4.0 };
+    one.depth_prior = prior;
+    let zero_it = Options { max_iterations: 0, ..Default::default() };
+    let c0 = ba::solve(&start, &zero_it).unwrap().initial_cost;
+    let c1 = ba::solve(&one, &zero_it).unwrap().initial_cost;
+    let rho = depths(&start.points)[0];
+    assert!((c1 - c0 - 0.5 * 4.0 * (rho - truth[0]).powi(2)).abs() < 1e-9 * c0.max(1.0));
+}
+
+#[test]
+fn invalid_depth_priors_are_rejected() {
+    use mambavo_core::ba::DepthPrior;
+    let (_, start) = synthetic::window(4, 10, 1, 0.0, 0.0, 32);
+    let m = start.points.len();
+    let opts = Options::default();
+    let with = |prior: Vec<DepthPrior>| {
+        let mut p = start.clone();
+        p.depth_prior = prior;
+        ba::solve(&p, &opts)
+    };
+    let ok = DepthPrior { inverse_depth: 0.5, weight: 1.0 };
+    assert!(with(vec![ok; m - 1]).is_err());
+    assert!(with(vec![DepthPrior { weight: -1.0, ..ok }; m]).is_err());
+    assert!(with(vec![DepthPrior { weight: f64::NAN, ..ok }; m]).is_err());
+    assert!(with(vec![DepthPrior { inverse_depth: f64::NAN, ..ok }; m]).is_err());
+    assert!(with(vec![DepthPrior { inverse_depth: f64::NAN, weight: 0.0 }; m]).is_ok());
+    let mut world = synthetic::to_world(&start);
+    world.depth_prior = vec![ok; world.points.len()];
+    assert!(ba::solve(&world, &opts).is_err());
+}

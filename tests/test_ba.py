@@ -137,6 +137,27 @@ def test_both_point_models_is_an_error():
         bundle_adjust(**start.kwargs(), points=np.zeros((12, 3)))
 
 
+def test_depth_prior_keeps_sensor_depths_and_rejects_bad_input():
+    gt, start = window_problem(6, 30, noise_px=1.0, seed=12)
+    m = len(gt.inverse_depth)
+    free = bundle_adjust(**start.kwargs(), max_iterations=30)
+    rho0 = gt.inverse_depth.copy()
+    rho0[::2] = np.nan  # no measurement there: weight 0, NaN allowed
+    w = np.where(np.isfinite(rho0), 1e10, 0.0)
+    r = bundle_adjust(**start.kwargs(), max_iterations=30, depth_prior=rho0, depth_prior_weight=w)
+    held = np.isfinite(rho0)
+    assert np.abs(r.inverse_depth[held] / gt.inverse_depth[held] - 1).max() < 1e-4
+    assert np.abs(free.inverse_depth[held] / gt.inverse_depth[held] - 1).max() > 1e-3
+    with pytest.raises(ValueError, match="together"):
+        bundle_adjust(**start.kwargs(), depth_prior=rho0)
+    with pytest.raises(ValueError, match="depth_prior"):
+        bundle_adjust(**start.kwargs(), depth_prior=rho0[:-1], depth_prior_weight=w[:-1])
+    with pytest.raises(ValueError, match="depth_prior_weight"):
+        bundle_adjust(**start.kwargs(), depth_prior=np.ones(m), depth_prior_weight=-np.ones(m))
+    with pytest.raises(TypeError, match="depth_prior"):
+        bundle_adjust(**start.kwargs(), depth_prior=["a"] * m, depth_prior_weight=np.ones(m))
+
+
 def test_degenerate_geometry_returns_status_not_nan():
     _, start = window_problem(4, 8, seed=9)
     kw = start.kwargs()

@@ -234,6 +234,27 @@ def test_rotation_heavy_ate_within_1_percent(rotation_seq):
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 
+def test_rgbd_rotation_heavy_uses_the_depth_prior(rotation_seq):
+    # With a depth input the window BA keeps a prior on each depth-made point's inverse depth
+    # (mapping.depth_sigma). Without it the BA trades the sensor's depth for a better fit of
+    # low-parallax noise and the camera centre freezes (measured 28.9 % of the path here).
+    seq, frames = rotation_seq
+    L = _path_length(seq.ground_truth)
+
+    def run(**overrides):
+        odo = Odometry(camera=seq.camera, **overrides)
+        results = [odo.track(f.image, f.timestamp, depth=f.depth) for f in frames]
+        _assert_finite_results(results)
+        res = odo.finish()
+        assert res.placed.all()
+        return ate(seq.ground_truth, res.trajectory, align="sim3").rmse / L
+
+    with_prior = run()
+    without = run(mapping__depth_sigma=0.0)
+    assert with_prior <= 0.04, f"ATE {100 * with_prior:.2f} % of the path"
+    assert with_prior < 0.5 * without
+
+
 def test_rgbd_depth_input_gives_metric_scale(short_seq):
     seq, frames = short_seq
     odo = Odometry(camera=seq.camera)

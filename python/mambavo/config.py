@@ -19,6 +19,7 @@ names and invalid values raise ``ValueError`` naming them.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
@@ -197,12 +198,18 @@ class MappingConfig:
     #: A depth input is trusted within this range (metres).
     min_depth: float = 0.05
     max_depth: float = 80.0
+    #: Relative standard deviation of a depth input: points made from depth keep a prior on
+    #: their inverse depth in the window BA (0: depth only initialises points).
+    depth_sigma: float = 0.02
 
     def validate(self) -> None:
         _positive(self, "min_parallax_deg", "max_reprojection_px", "min_depth", "max_depth",
                   "immature_weight")
         _check(self.max_depth > self.min_depth, "mapping.max_depth", "> mapping.min_depth",
                self.max_depth)
+        _check(isinstance(self.depth_sigma, (int, float)) and not isinstance(self.depth_sigma, bool)
+               and math.isfinite(self.depth_sigma) and self.depth_sigma >= 0,
+               "mapping.depth_sigma", "a finite number >= 0", self.depth_sigma)
 
 
 @dataclass

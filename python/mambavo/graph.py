@@ -130,6 +130,8 @@ class PointFrameGraph:
         self.host = g(self.host if old else None, (), -1, np.int64)        # frame; -1: no point
         self.host_uv = g(self.host_uv if old else None, (2,), np.nan, np.float64)
         self.inv_depth = g(self.inv_depth if old else None, (), np.nan, np.float64)
+        # A depth input's inverse depth at the host pixel (NaN: none): the BA prior.
+        self.depth_prior = g(self.depth_prior if old else None, (), np.nan, np.float64)
         self.colour = g(self.colour if old else None, (3,), 0, np.uint8)
         self.bad = g(self.bad if old else None, (), 0, np.int32)           # outlier count
         self.mature = g(self.mature if old else None, (), False, bool)     # depth observed
@@ -158,6 +160,7 @@ class PointFrameGraph:
         self.host[slots] = -1
         self.first[slots] = -1
         self.inv_depth[slots] = np.nan
+        self.depth_prior[slots] = np.nan
         self.bad[slots] = 0
         self.mature[slots] = False
         self._index_dirty = True
@@ -255,6 +258,7 @@ class PointFrameGraph:
             self.first_uv[s_new] = obs.uv[new]
             self.host[s_new] = -1
             self.inv_depth[s_new] = np.nan
+            self.depth_prior[s_new] = np.nan
             self.bad[s_new] = 0
             self.mature[s_new] = False
             if colours is not None:
@@ -323,6 +327,8 @@ class PointFrameGraph:
                 self.inv_depth[g] = 1.0 / z[good]
                 self.host[b] = -1
                 self.inv_depth[b] = np.nan
+                # A depth prior belongs to its host pixel: it does not move with the point.
+                self.depth_prior[s_h] = np.nan
                 self.first[b] = f
                 self.first_uv[b] = k.uv[j[mh][~good]]
                 need_h[s_h] = False
@@ -421,6 +427,7 @@ class PointFrameGraph:
             self.host[gs] = h
             self.host_uv[gs] = self.first_uv[gs]
             self.inv_depth[gs] = rho[m][good]
+            self.depth_prior[gs] = np.nan
             self.mature[gs] = True
             created += int(good.sum())
             if immature:
@@ -429,6 +436,7 @@ class PointFrameGraph:
                 self.host[ls] = h
                 self.host_uv[ls] = self.first_uv[ls]
                 self.inv_depth[ls] = rho_med
+                self.depth_prior[ls] = np.nan
                 self.mature[ls] = False
                 created += int(low.sum())
         if created:
@@ -448,6 +456,7 @@ class PointFrameGraph:
         self.host[ss] = frame
         self.host_uv[ss] = kf.uv[ok]
         self.inv_depth[ss] = 1.0 / d[ok]
+        self.depth_prior[ss] = 1.0 / d[ok]
         self.first[ss] = frame
         self.first_uv[ss] = kf.uv[ok]
         self.mature[ss] = True
@@ -466,6 +475,7 @@ class PointFrameGraph:
         self.first[ss] = frame
         self.first_uv[ss] = kf.uv[obs_index]
         self.inv_depth[ss] = inv_depth
+        self.depth_prior[ss] = np.nan
         self.mature[ss] = True
         self._world_dirty = True
 
@@ -525,8 +535,14 @@ class PointFrameGraph:
     def bundle_adjust(self, *, iterations: int = 6, huber_px: float = 1.5, n_fixed: int = 2,
                       outlier_px: float = 3.0, fixed_scale: bool = True,
                       min_parallax_deg: Optional[float] = 1.0,
-                      immature_weight: float = 1.0) -> BAReport:
-        """Window BA (Rust); writes back poses and inverse depths, prunes outliers."""
+                      immature_weight: float = 1.0,
+                      depth_sigma: Optional[float] = None) -> BAReport:
+        """Window BA (Rust); writes back poses and inverse depths, prunes outliers.
+
+        ``depth_sigma``: relative standard deviation of a depth input; points created from
+        depth then keep a prior ``½ (ρ − ρ₀)² / (σ ρ₀)²`` on their inverse depth (in the
+        units of a 1-px observation), so the window cannot trade the sensor's metric depth
+        for a better fit of low-parallax noise. None: depth only initialises points."""
         from .solvers import bundle_adjust
 
         nfix_req = n_fixed if fixed_scale else 1
@@ -545,11 +561,20 @@ class PointFrameGraph:
         if immature_weight != 1.0:
             ew[~self.mature[prob["e_slot"]]] *= immature_weight
         w = np.repeat(ew[:, None], 2, axis=1)
+        prior = {}
+        if depth_sigma is not None and depth_sigma > 0:
+            rho0 = self.depth_prior[pts]
+            has = np.isfinite(rho0) & (rho0 > 0)
+            if has.any():
+                wp = np.zeros(len(pts))
+                wp[has] = 1.0 / (depth_sigma * rho0[has]) ** 2
+                prior = dict(depth_prior=np.where(has, rho0, 0.0), depth_prior_weight=wp)
         try:
             res = bundle_adjust(poses, self.K, prob["e_pt"], prob["e_fr"], prob["e_uv"], w,
                                 n_fixed=nfix, huber=float(huber_px),
                                 inverse_depth=self.inv_depth[pts], point_hosts=hosts,
-                                host_pixels=self.host_uv[pts], max_iterations=int(iterations),
+                                host_pixels=self.host_uv[pts], **prior,
+                                max_iterations=int(iterations),
                                 min_depth=1e-6, max_residual=64.0)
         except ValueError as exc:
             return BAReport(False, "error", message=str(exc))
@@ -586,6 +611,7 @@ class PointFrameGraph:
             self.first_uv[soft] = self.host_uv[soft]
             self.host[soft] = -1
             self.inv_depth[soft] = np.nan
+            self.depth_prior[bp] = np.nan
             self.mature[bp] = False
             self.alive[worst] = False
             self.host[worst] = -1
@@ -631,6 +657,7 @@ class PointFrameGraph:
             self.set_pose(f, T)
         n = self._n
         self.inv_depth[:n] = self.inv_depth[:n] / scale
+        self.depth_prior[:n] = self.depth_prior[:n] / scale
         self._world_dirty = True
 
     # --- re-initialisation, export ----------------------------------------------------------
@@ -655,6 +682,7 @@ class PointFrameGraph:
         part of a Sim(3) correction of the window."""
         n = self._n
         self.inv_depth[:n] = self.inv_depth[:n] / float(scale)
+        self.depth_prior[:n] = self.depth_prior[:n] / float(scale)
         self._world_dirty = True
 
     def reset(self) -> None:
@@ -678,6 +706,7 @@ class PointFrameGraph:
         self.host[:] = -1
         self.first[:] = -1
         self.inv_depth[:] = np.nan
+        self.depth_prior[:] = np.nan
         self.bad[:] = 0
         self._index_dirty = True
         self._world_dirty = True

@@ -49,6 +49,17 @@ pub struct Problem {
     pub intrinsics: Vec<Pinhole>,
     pub points: Points,
     pub edges: Vec<Edge>,
+    /// Inverse-depth priors (a depth sensor's measurement at the host pixel): one per point
+    /// or none (empty). Only for anchored inverse-depth points; weight 0 leaves a point free.
+    pub depth_prior: Vec<DepthPrior>,
+}
+
+/// A prior `½ w (ρ − ρ₀)²` on a point's inverse depth, added to the cost of eq. 8.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthPrior {
+    pub inverse_depth: f64,
+    /// Information `1/σ_ρ²` in the units of the pixel weights (`w = 1`: σ = 1 px).
+    pub weight: f64,
 }
 
 /// Which linear solver handles the reduced camera system.
@@ -183,6 +194,25 @@ impl Problem {
             }
             if let Some(i) = inverse_depth.iter().position(|d| !d.is_finite()) {
                 return Err(Error::invalid("inverse_depth", format!("finite values (point {i})")));
+            }
+        }
+        if !self.depth_prior.is_empty() {
+            if !matches!(self.points, Points::InverseDepth { .. }) {
+                return Err(Error::invalid("depth_prior", "anchored inverse-depth points (not 3-D points)"));
+            }
+            if self.depth_prior.len() != m {
+                return Err(Error::invalid(
+                    "depth_prior",
+                    format!("one prior per point ({m}), got {}", self.depth_prior.len()),
+                ));
+            }
+            for (i, d) in self.depth_prior.iter().enumerate() {
+                if !(d.weight >= 0.0 && d.weight.is_finite()) {
+                    return Err(Error::invalid("depth_prior_weight", format!("finite values >= 0 (point {i})")));
+                }
+                if d.weight > 0.0 && !(d.inverse_depth > 0.0 && d.inverse_depth.is_finite()) {
+                    return Err(Error::invalid("depth_prior", format!("finite inverse depths > 0 where weighted (point {i})")));
+                }
             }
         }
         for (i, e) in self.edges.iter().enumerate() {

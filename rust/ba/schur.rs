@@ -561,6 +561,15 @@ fn linearize_chunk<const D: usize>(
             let j1 = jt.row(1).transpose();
             *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
         }
+        if D == 1 {
+            if let Some(prior) = problem.depth_prior.get(k).filter(|d| d.weight > 0.0) {
+                // ½ w (ρ − ρ₀)²: one more row of J with Jacobian 1 on the point.
+                let r = xk[0] - prior.inverse_depth;
+                c[(0, 0)] += prior.weight;
+                g[0] += prior.weight * r;
+                *cost += 0.5 * prior.weight * r * r;
+            }
+        }
         c_out[k - range.start] = c;
         g_out[k - range.start] = g;
     }

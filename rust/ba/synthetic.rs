@@ -83,6 +83,7 @@ pub fn window(n: usize, per_frame: usize, n_fixed: usize, noise_px: f64, outlier
         intrinsics: vec![k; n],
         points: Points::InverseDepth { host, pixel, inverse_depth: inv },
         edges,
+        depth_prior: vec![],
     };
     let mut start = gt.clone();
     for p in start.poses.iter_mut().skip(n_fixed) {
@@ -114,7 +115,7 @@ pub fn global(n: usize, m: usize, noise_px: f64, seed: u64) -> (Problem, Problem
             }
         }
     }
-    let gt = Problem { poses, n_fixed: 2, intrinsics: vec![k; n], points: Points::World(points), edges };
+    let gt = Problem { poses, n_fixed: 2, intrinsics: vec![k; n], points: Points::World(points), edges, depth_prior: vec![] };
     let mut start = gt.clone();
     for p in start.poses.iter_mut().skip(2) {
         *p = SE3::exp(&rng.v6(0.02, 0.005)).compose(p);
@@ -143,5 +144,5 @@ pub fn to_world(p: &Problem) -> Problem {
         edges.push(Edge { point: i, frame: host[i], target: pixel[i], weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
     }
     edges.sort_by_key(|e| (e.point, e.frame));
-    Problem { poses: p.poses.clone(), n_fixed: p.n_fixed, intrinsics: p.intrinsics.clone(), points: Points::World(points), edges }
+    Problem { poses: p.poses.clone(), n_fixed: p.n_fixed, intrinsics: p.intrinsics.clone(), points: Points::World(points), edges, depth_prior: vec![] }
 }

@@ -1,7 +1,7 @@
 //! Binding of `ba::solve`: validated numpy in, a dict of numpy arrays out.
 
 use super::validate::{check_positive, check_unit_quaternions, float_rows, index_array, split_rows, to_numpy, to_py_err};
-use crate::ba::{self, Edge, LinearSolver, Options, Points, Problem};
+use crate::ba::{self, DepthPrior, Edge, LinearSolver, Options, Points, Problem};
 use crate::camera::Pinhole;
 use crate::lie::SE3;
 use nalgebra::{Vector2, Vector3};
@@ -25,7 +25,7 @@ fn rows_of(obj: &Bound<'_, PyAny>, name: &str, len: usize, expected: usize) -> P
 #[pyo3(signature = (
     poses_cw, intrinsics, n_fixed, edge_points, edge_frames, targets, weights, huber=None, *,
     inverse_depth=None, point_hosts=None, host_pixels=None, points=None,
-    max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
+    depth_prior=None, depth_prior_weight=None, max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
     min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false
 ))]
 #[allow(clippy::too_many_arguments)]
@@ -43,6 +43,8 @@ fn bundle_adjust<'py>(
     point_hosts: Option<&Bound<'py, PyAny>>,
     host_pixels: Option<&Bound<'py, PyAny>>,
     points: Option<&Bound<'py, PyAny>>,
+    depth_prior: Option<&Bound<'py, PyAny>>,
+    depth_prior_weight: Option<&Bound<'py, PyAny>>,
     max_iterations: usize,
     initial_lambda: f64,
     function_tolerance: f64,
@@ -121,7 +123,25 @@ fn bundle_adjust<'py>(
     };
     let point_dim = if matches!(pts, Points::InverseDepth { .. }) { 1 } else { 3 };
     let pt_idx = index_array(edge_points, "edge_points", Some(n_edges), pts.len())?;
+    let depth_prior = match (depth_prior, depth_prior_weight) {
+        (None, None) => vec![],
+        (Some(v), Some(w)) => {
+            let v = float_rows(v, "depth_prior", &[], false)?;
+            let w = float_rows(w, "depth_prior_weight", &[], false)?;
+            if v.n != pts.len() || w.n != pts.len() {
+                return Err(PyValueError::new_err(format!(
+                    "depth_prior and depth_prior_weight must have one entry per point ({}), got {} and {}",
+                    pts.len(),
+                    v.n,
+                    w.n
+                )));
+            }
+            v.data.iter().zip(&w.data).map(|(&inverse_depth, &weight)| DepthPrior { inverse_depth, weight }).collect()
+        }
+        _ => return Err(PyValueError::new_err("depth_prior and depth_prior_weight must be given together")),
+    };
     let problem = Problem {
+        depth_prior,
         poses: poses.data.chunks(7).map(SE3::from_slice).collect(),
         n_fixed,
         intrinsics: k.data.chunks(4).map(Pinhole::from_slice).collect(),

@@ -59,6 +59,8 @@ def bundle_adjust(
     point_hosts=None,
     host_pixels=None,
     points=None,
+    depth_prior=None,
+    depth_prior_weight=None,
     max_iterations: int = 20,
     initial_lambda: float = 1e-4,
     function_tolerance: float = 1e-10,
@@ -80,6 +82,11 @@ def bundle_adjust(
         inverse_depth, point_hosts, host_pixels: (M,), (M,), (M, 2): anchored inverse-depth
             points (DPVO): ρ = 1/z in the host frame at the host pixel. Or instead:
         points: (M, 3) world points.
+        depth_prior, depth_prior_weight: (M,) each, inverse-depth points only: a prior
+            ``½ w (ρ − ρ₀)²`` per point (e.g. a depth sensor's reading at the host pixel),
+            ``w`` in the units of ``weights`` (w = 1/σ_ρ² with σ in the pixel units of w = 1);
+            w = 0 leaves a point free (its ρ₀ may then be NaN). Not differentiated by
+            :class:`mambavo.ba.DifferentiableBA`.
         max_iterations: LM iterations (each linear solve counts, accepted or not).
         initial_lambda: initial damping, relative to the Hessian diagonal.
         function_tolerance, step_tolerance: convergence on relative cost decrease / step norm.
@@ -131,6 +138,16 @@ def bundle_adjust(
         kwargs["inverse_depth"] = as_float64(inverse_depth, "inverse_depth")
         kwargs["point_hosts"] = as_index(point_hosts, "point_hosts")
         kwargs["host_pixels"] = as_float64(host_pixels, "host_pixels")
+    if depth_prior is not None or depth_prior_weight is not None:
+        if depth_prior is None or depth_prior_weight is None:
+            raise ValueError("depth_prior and depth_prior_weight must be given together")
+        depth_prior_weight = as_float64(depth_prior_weight, "depth_prior_weight")
+        depth_prior = as_float64(depth_prior, "depth_prior")
+        if depth_prior.shape == depth_prior_weight.shape:
+            # Unweighted entries carry no measurement: NaN there is allowed.
+            depth_prior = np.where(depth_prior_weight > 0, depth_prior, 0.0)
+        kwargs["depth_prior"] = as_float64(depth_prior, "depth_prior")
+        kwargs["depth_prior_weight"] = depth_prior_weight
     out = _core.bundle_adjust(
         poses_cw,
         intrinsics,
