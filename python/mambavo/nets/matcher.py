@@ -290,8 +290,10 @@ class SemiDenseMatcher(nn.Module):
     def _full_res(fine: FeatureMap) -> Tensor:
         """The fine map at 1/1, (B, H, W, C): bilinear ×2 upsampling of the 1/2 map, equal
         to sampling it at the integer pixels (see :mod:`mambavo.nets.common`)."""
-        up = F.interpolate(fine.data, scale_factor=fine.stride, mode="bilinear",
-                           align_corners=False)
+        # Channels-last in and out: the permuted view is then already contiguous (saves a
+        # full-resolution copy per image).
+        src = fine.data.contiguous(memory_format=torch.channels_last)
+        up = F.interpolate(src, scale_factor=fine.stride, mode="bilinear", align_corners=False)
         return up.permute(0, 2, 3, 1).contiguous()
 
     @staticmethod
