@@ -434,3 +434,19 @@ def test_euroc_intrinsics_override_without_sensor_yaml(tmp_path):
         load_sequence(tmp_path)
     seq = load_sequence(tmp_path, intrinsics=[40, 40, 32, 24])
     assert seq.camera == Camera((40, 40, 32, 24), W, H) and np.allclose(seq.T_BS, np.eye(4))
+
+
+def test_resized_depth_is_sampled_at_pixel_centres(tmp_path):
+    # A 1/4 downscale: output pixel (u, v) covers source pixels 4u..4u+3, centre 4u+1.5;
+    # nearest-neighbour depth must come from 4u+2 (OpenCV's INTER_NEAREST took 4u).
+    from mambavo.data.synthetic import make_sequence
+
+    seq = make_sequence(seed=4, num_frames=2, width=320, height=240, motion="slow")
+    root = seq.write_tum(tmp_path / "tum")
+    full = load_sequence(root)[0].depth
+    small = load_sequence(root, resize=(80, 60))[0].depth
+    assert small.shape == (60, 80)
+    expect = full[2::4, 2::4]
+    both = np.isfinite(expect) & np.isfinite(small) & (expect > 0)
+    assert both.mean() > 0.9
+    np.testing.assert_array_equal(small[both], expect[both])

@@ -273,7 +273,9 @@ class SequenceReader:
             return self._undistorter(img, nearest=nearest)
         if self._resize is not None and img.shape[1::-1] != tuple(self._resize):
             if nearest:
-                interp = cv2.INTER_NEAREST
+                # Pixel-centre aligned (plain INTER_NEAREST takes each output pixel's top-left
+                # source pixel: depth shifted by up to half an output pixel).
+                interp = cv2.INTER_NEAREST_EXACT
             elif self._resize[0] < img.shape[1]:
                 interp = cv2.INTER_AREA  # anti-aliased downscaling
             else:

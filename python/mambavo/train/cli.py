@@ -33,7 +33,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-tap", action="store_true", help="ablation: no g and no Λ")
     p.add_argument("--no-grad-weight", action="store_true", help="ablation: g = 1")
     p.add_argument("--no-history-balance", action="store_true", help="ablation: Λ = 1")
-    p.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast on CUDA")
+    amp = p.add_mutually_exclusive_group()
+    amp.add_argument("--amp", action="store_true",
+                     help="bfloat16 autocast of the networks (CPU or CUDA)")
+    amp.add_argument("--no-amp", action="store_true", help="no bfloat16 autocast")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any option, section__field=VALUE (VALUE parsed as JSON if it can be)")
     p.add_argument("--no-progress", action="store_true")
@@ -64,6 +67,8 @@ def config_from_args(args: argparse.Namespace):
         over["tap__grad_weight"] = False
     if args.no_tap or args.no_history_balance:
         over["tap__history_balance"] = False
+    if args.amp:
+        over["amp"] = True
     if args.no_amp:
         over["amp"] = False
     for item in args.set:

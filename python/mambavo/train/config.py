@@ -44,7 +44,8 @@ class DataConfig:
 
     ``source``: ``synthetic`` (:mod:`mambavo.data.synthetic`: exact depth, poses and
     correspondences) or ``tartanair`` (the ``tartanair_root`` folders of TartanAir
-    trajectories with ``depth_left``; correspondences from depth and poses).
+    trajectories: ``image_left``, ``pose_left.txt`` and ``depth_left`` — depth is required;
+    correspondences from depth and poses; validation stays on the synthetic sequences).
     ``train_sequences``/``val_sequences`` synthetic sequences of ``frames`` frames
     (seeds ``seed``… and ``seed + 1000``…); windows of ``window`` frames with a random
     frame stride in ``[1, max_stride]``; images ``width``×``height``. ``depth_noise``:
@@ -236,8 +237,10 @@ class TrainConfig:
     and GMM jointly through the BA with eq. 10–14. ``val_every``/``ckpt_every``/
     ``log_every``: in steps (0: never; validation and a checkpoint also run at the end).
     ``device``: ``'auto'`` (CUDA when available), ``'cpu'``, ``'cuda'``, ``'cuda:1'``…;
-    ``amp``: bfloat16 autocast of the networks on CUDA (ignored on CPU); ``threads``:
-    torch CPU threads (0: leave torch's default).
+    ``amp``: bfloat16 autocast of the networks on the training device (CPU or CUDA; the
+    coordinate stages, PnP, losses and BA stay float32/float64, see
+    :mod:`mambavo.train.model`); off by default, on in the ``paper`` preset (a GPU run);
+    ``threads``: torch CPU threads (0: leave torch's default).
     """
 
     data: DataConfig = field(default_factory=DataConfig)
@@ -252,7 +255,7 @@ class TrainConfig:
     log_every: int = 1
     seed: int = 0
     device: str = "auto"
-    amp: bool = True
+    amp: bool = False
     threads: int = 0
     preset: str = "default"
 
@@ -360,7 +363,7 @@ def _paper() -> TrainConfig:
                         train_sequences=64, val_sequences=4, val_frames=100),
         model=ModelConfig(net="paper", k=96, ba_iterations=4),
         optim=OptimConfig(lr=1e-4, warmup=500),
-        steps=100000, pretrain_steps=20000, val_every=2000, ckpt_every=1000,
+        steps=100000, pretrain_steps=20000, val_every=2000, ckpt_every=1000, amp=True,
     )
 
 

@@ -17,6 +17,15 @@ For a window of W frames with frame 0 as the host (the reference keyframe r):
 
 Poses are window-local: frame 0 is the world (identity). Gradients reach GIM (through the
 tokens) and GMM (through Δp and w); the matches and the PnP are constants.
+
+Mixed precision (``WindowModel.amp``): the networks' layers (backbone, coarse transformer,
+fine pyramid, context encoder, token fusion, GMM) run under ``torch.autocast`` with
+bfloat16 on the input's device type (CPU or CUDA alike). Everything that computes or reads
+pixel coordinates runs in float32 on float32 copies of the maps — the matcher's mutual
+nearest neighbours and fine sub-pixel stages, the bilinear sampling of tokens and
+correlations (the nets take a coordinate's dtype from its map, and bfloat16's step is
+0.5 px at 100 px) — and the PnP, reprojection, losses and the BA stay float64/float32
+outside autocast.
 """
 
 from __future__ import annotations
@@ -90,6 +99,11 @@ def _expand_feats(f: BackboneFeatures, n: int) -> BackboneFeatures:
     return BackboneFeatures(*(t.expand(n, *t.shape[1:]) for t in (f.x1, f.x2, f.coarse)))
 
 
+def _float_map(f: FeatureMap) -> FeatureMap:
+    """``f`` with float32 data (a no-op for float32 maps; keeps the gradient)."""
+    return f if f.data.dtype == torch.float32 else FeatureMap(f.data.float(), f.stride)
+
+
 class WindowModel(nn.Module):
     """GIM + GMM + differentiable BA for a window (see the module docstring).
 
@@ -128,9 +142,29 @@ class WindowModel(nn.Module):
                    cfg.seed, m.obs_noise_px)
 
     def _autocast(self, device: torch.device):
-        if self.amp and device.type == "cuda":
-            return torch.autocast("cuda", dtype=torch.bfloat16)
+        """bfloat16 autocast on ``device``'s type when :attr:`amp` (else a no-op)."""
+        if self.amp:
+            return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def _match(self, images: Tensor, targets=None):
+        """GIM's matcher on the pairs (frame 0, frame τ). With :attr:`amp` its layers run in
+        bfloat16 and the coordinate stages (as in ``SemiDenseMatcher.forward``) in float32
+        on float32 copies of the maps."""
+        m = self.gim.matcher
+        W = images.shape[0]
+        img0, img1 = images[:1].expand(W - 1, -1, -1, -1), images[1:]
+        with self._autocast(images.device):
+            feats = m.extract(images)
+            f0 = _expand_feats(_slice_feats(feats, slice(0, 1)), W - 1)
+            ft = _slice_feats(feats, slice(1, W))
+            if not self.amp:
+                return m(img0, img1, feats0=f0, feats1=ft, targets=targets)
+            c0, c1, conf, log_conf = m.coarse(f0, ft)
+            fine0 = m.pyramid(c0, f0.x2, f0.x1)
+            fine1 = m.pyramid(c1, ft.x2, ft.x1)
+        return m.select(conf.float(), log_conf.float(), _float_map(fine0), _float_map(fine1),
+                        f0.coarse_hw, ft.coarse_hw, W - 1, targets)
 
     # --- the pieces ------------------------------------------------------------------------
     def _host_points(self, allm, depth: Tensor):
@@ -201,12 +235,7 @@ class WindowModel(nn.Module):
         if W < 2:
             raise ValueError(f"a window needs at least 2 frames, got {W}")
         K = window.intrinsics.detach().double().cpu().numpy()
-        with self._autocast(dev):
-            feats = self.gim.matcher.extract(images)
-            f0 = _expand_feats(_slice_feats(feats, slice(0, 1)), W - 1)
-            ft = _slice_feats(feats, slice(1, W))
-            mout = self.gim.matcher(images[:1].expand(W - 1, -1, -1, -1), images[1:],
-                                    feats0=f0, feats1=ft, targets=matcher_targets)
+        mout = self._match(images, matcher_targets)
         allm = mout.matches
         nm = allm.mask.sum(1)
         if not geometry:
@@ -239,7 +268,7 @@ class WindowModel(nn.Module):
             p_init[..., 1] = p_init[..., 1].clamp(0, h - 1)
         p_init32 = p_init.float()
         with self._autocast(dev):
-            ctx = self.gim.context(images)
+            ctx = _float_map(self.gim.context(images))     # float32 maps: exact sampling
             pair = PairFeatures(mout.fine0, mout.fine1, FeatureMap(ctx.data[1:], ctx.stride))
             _, _, F_t = self.gim.tokens_at(pair, p_init32, edge)               # (W-1, N, D)
             gcfg = self.gmm.cfg

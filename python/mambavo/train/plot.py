@@ -82,17 +82,33 @@ def plot_losses(log: PathLike, png: PathLike, smooth: int = 20, title: str = "")
     return out
 
 
-def plot_validation(logs: Mapping[str, PathLike], png: PathLike, title: str = "") -> Path:
-    """Validation ATE against step for several runs (e.g. TAP on/off)."""
+def plot_validation(logs: Mapping[str, Union[PathLike, Sequence[PathLike]]], png: PathLike,
+                    title: str = "") -> Path:
+    """Validation ATE against step (steps done) for several runs (e.g. TAP on/off). A value
+    of ``logs`` may be a list of logs (seeds of one variant): their mean is drawn, the
+    single runs faint."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for name, path in logs.items():
-        xs, ys = _series(read_log(path), "val_ate")
-        ax.plot(xs, ys, "o-", label=name)
+    for name, paths in logs.items():
+        many = not isinstance(paths, (str, os.PathLike))
+        curves = []
+        for path in (paths if many else [paths]):
+            xs, ys = _series(read_log(path), "val_ate")
+            curves.append(([x + 1 for x in xs], ys))     # the log's step is 0-based
+        if not many or len(curves) == 1:
+            ax.plot(*curves[0], "o-", label=name)
+            continue
+        n = min(len(c[0]) for c in curves)
+        xs = curves[0][0][:n]
+        mean = np.mean([c[1][:n] for c in curves], 0)
+        line, = ax.plot(xs, mean, "o-", label=f"{name} (mean of {len(curves)})")
+        for cx, cy in curves:
+            ax.plot(cx, cy, "-", color=line.get_color(), alpha=0.25, lw=1)
     ax.set_xlabel("step")
     ax.set_ylabel("validation ATE, Sim(3) (m)")
     ax.grid(alpha=0.3)

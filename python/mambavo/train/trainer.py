@@ -8,7 +8,7 @@ differentiable BA with the losses of eq. 10–11 balanced by TAP (eq. 12–14).
 
 Per step: one window (per process) from :class:`~mambavo.train.data.WindowSampler`, AdamW
 with a per-phase linear warm-up + cosine schedule, gradient clipping, bfloat16 autocast of
-the networks on CUDA when ``cfg.amp``. Rank 0 writes ``log.csv`` (every loss term, g and
+the networks on the training device (CPU or CUDA) when ``cfg.amp``. Rank 0 writes ``log.csv`` (every loss term, g and
 Λ, the learning rate, the gradient norm, validation ATE), ``last.pt`` (everything needed to
 resume: plain state dicts, the config as a dict, the step; ``torch.load(path,
 weights_only=True)`` reads it) and ``model.pt`` (the network weights and config only).
