@@ -209,12 +209,16 @@ class PointFrameGraph:
         out[ok] = self._X[slots[ok]]
         return out
 
-    def _compute_world(self, slots: np.ndarray) -> np.ndarray:
+    def _compute_world(self, slots: np.ndarray, inv_depth: Optional[np.ndarray] = None
+                       ) -> np.ndarray:
+        """World points of ``slots`` from their host ray at ``inv_depth`` (default: the
+        estimate; :attr:`depth_prior` gives the depth input's point)."""
+        inv = self.inv_depth if inv_depth is None else inv_depth
         slots = np.asarray(slots, dtype=np.int64)
         out = np.full((len(slots), 3), np.nan)
         if len(slots) == 0:
             return out
-        hp = self.alive[slots] & (self.host[slots] >= 0) & np.isfinite(self.inv_depth[slots])
+        hp = self.alive[slots] & (self.host[slots] >= 0) & np.isfinite(inv[slots])
         pos = np.nonzero(hp)[0]
         hosts = self.host[slots[pos]]
         fx, fy, cx, cy = self.K
@@ -225,7 +229,7 @@ class PointFrameGraph:
             b = np.stack([(self.host_uv[sel, 0] - cx) / fx, (self.host_uv[sel, 1] - cy) / fy,
                           np.ones(len(sel))], 1)
             with np.errstate(divide="ignore", invalid="ignore"):
-                Xh = b / self.inv_depth[sel][:, None]
+                Xh = b / inv[sel][:, None]
             out[p] = Xh @ T_wh[:3, :3].T + T_wh[:3, 3]
         return out
 
@@ -308,6 +312,9 @@ class PointFrameGraph:
         X_all = np.full((n, 3), np.nan)
         hs = np.nonzero(hosted)[0]
         X_all[hs] = self._compute_world(hs)
+        # ... and of their depth-input measurements, which move with them as priors.
+        X_prior = np.full((n, 3), np.nan)
+        X_prior[hs] = self._compute_world(hs, self.depth_prior)
         need_h = hosted & referenced
         need_c = self.alive[:n] & (self.host[:n] < 0) & (self.first[:n] == frame) & referenced
         for f in frames:                           # oldest first
@@ -327,8 +334,11 @@ class PointFrameGraph:
                 self.inv_depth[g] = 1.0 / z[good]
                 self.host[b] = -1
                 self.inv_depth[b] = np.nan
-                # A depth prior belongs to its host pixel: it does not move with the point.
-                self.depth_prior[s_h] = np.nan
+                # The measured point's inverse depth in the new host (NaN: no measurement).
+                _, zp = project(k.T_cw, X_prior[g], self.K)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    self.depth_prior[g] = np.where(zp > 1e-9, 1.0 / zp, np.nan)
+                self.depth_prior[b] = np.nan
                 self.first[b] = f
                 self.first_uv[b] = k.uv[j[mh][~good]]
                 need_h[s_h] = False
