@@ -42,10 +42,6 @@ def shared_sequences() -> Optional[Path]:
     return None
 
 
-def path_length(traj) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)))
-
-
 def run_one(camera, frames, ground_truth, **overrides) -> Dict:
     t0 = time.perf_counter()
     try:
@@ -58,7 +54,7 @@ def run_one(camera, frames, ground_truth, **overrides) -> Dict:
             odo.track(f.image, f.timestamp)
         res = odo.finish()
     wall = time.perf_counter() - t0
-    length = path_length(ground_truth)
+    length = ground_truth.path_length
     try:
         a = ate(ground_truth, res.trajectory, align="sim3")
     except ValueError as exc:  # e.g. every frame at one position: no alignment possible
@@ -119,7 +115,7 @@ def main(argv=None) -> int:
                 cells.append(f"{r['ate_m']:.3f} m ({r['ate_pct']:.1f} %)"
                              + ("" if r["placed"] == r["frames"]
                                 else f", {r['placed']}/{r['frames']}"))
-        print(f"| {name} ({path_length(gt):.1f} m) | " + " | ".join(cells) + " |")
+        print(f"| {name} ({gt.path_length:.1f} m) | " + " | ".join(cells) + " |")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

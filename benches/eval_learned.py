@@ -225,10 +225,6 @@ def pair_sets(n_pairs: int, skip_real: bool):
 
 
 # --- tracker ATE ----------------------------------------------------------------------------
-def path_length(traj) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)))
-
-
 def run_tracker(camera, frames, gt, **overrides) -> Dict:
     from mambavo.eval import ate
     from mambavo.odometry import Odometry
@@ -249,7 +245,7 @@ def run_tracker(camera, frames, gt, **overrides) -> Dict:
         a = ate(gt, res.trajectory, align="sim3")
     except ValueError as exc:
         return {"error": f"no ATE: {exc}"[:80], "placed": placed, "frames": len(frames)}
-    return {"ate_m": float(a.rmse), "ate_pct": 100.0 * float(a.rmse) / path_length(gt),
+    return {"ate_m": float(a.rmse), "ate_pct": 100.0 * float(a.rmse) / gt.path_length,
             "placed": placed, "frames": len(frames), "fps": len(frames) / wall}
 
 

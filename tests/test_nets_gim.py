@@ -18,12 +18,8 @@ from mambavo.nets.losses import (build_targets, coarse_loss, correspondence_at, 
 from mambavo.nets.matcher import SemiDenseMatcher, mutual_nearest
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# The small networks are timed and compared on one thread (results do not depend on it).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 TINY = NetConfig(

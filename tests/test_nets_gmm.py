@@ -9,12 +9,8 @@ from mambavo.nets import GMM, get_config, make_gmm
 from mambavo.nets.config import GMMConfig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# The small networks are timed and compared on one thread (results do not depend on it).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SMALL = GMMConfig(dim=16, heads=2, blocks=2, d_state=4, d_conv=3, expand=2, window=4)

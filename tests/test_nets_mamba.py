@@ -9,12 +9,8 @@ from mambavo.nets.mamba import (MambaStack, mamba_ssm_available, resolve_scan_mo
 TORCH_PATHS = ("sequential", "chunked", "parallel", "auto")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# The small networks are timed and compared on one thread (results do not depend on it).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def naive_scan(u, delta, A, B, C, D=None, z=None, h0=None):

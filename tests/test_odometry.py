@@ -21,10 +21,6 @@ from mambavo.odometry import STATUSES, Odometry
 # --- shared sequences (rendered once per module) ------------------------------------------
 
 
-def _path_length(traj) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)))
-
-
 @pytest.fixture(scope="module")
 def slow_seq():
     seq = make_sequence(seed=3, num_frames=90, width=320, height=240, motion="slow",
@@ -153,7 +149,7 @@ def test_gmm_refinement_in_the_tracker(short_seq):
     _assert_finite_results(results)
     assert res.placed.all()
     rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / \
-        _path_length(seq.ground_truth)
+        seq.ground_truth.path_length
     assert rel <= 0.02, f"ATE {100 * rel:.2f} % of the path"
     with pytest.raises(ValueError, match="weights"):
         Odometry(camera=seq.camera, refine="gmm", frontend__weights="/nonexistent.pt")
@@ -209,7 +205,7 @@ def _accuracy(seq, frames, **overrides):
     odo, results, res = _run(seq, frames, **overrides)
     _assert_finite_results(results)
     a = ate(seq.ground_truth, res.trajectory, align="sim3")
-    return res, a.rmse / _path_length(seq.ground_truth)
+    return res, a.rmse / seq.ground_truth.path_length
 
 
 def test_slow_motion_ate_within_1_percent(slow_seq):
@@ -241,7 +237,7 @@ def test_rgbd_rotation_heavy_uses_the_depth_prior(rotation_seq):
     # (mapping.depth_sigma). Without it the BA trades the sensor's depth for a better fit of
     # low-parallax noise and the camera centre freezes (measured 28.9 % of the path here).
     seq, frames = rotation_seq
-    L = _path_length(seq.ground_truth)
+    L = seq.ground_truth.path_length
 
     def run(**overrides):
         odo = Odometry(camera=seq.camera, **overrides)
@@ -265,7 +261,7 @@ def test_rgbd_depth_input_gives_metric_scale(short_seq):
     res = odo.finish()
     assert res.placed.all()
     a = ate(seq.ground_truth, res.trajectory, align="se3")   # no scale: depth is metric
-    assert a.rmse < 0.01 * max(_path_length(seq.ground_truth), 0.1) + 0.005
+    assert a.rmse < 0.01 * max(seq.ground_truth.path_length, 0.1) + 0.005
 
 
 # --- finish(), keyframes, point cloud, PLY ------------------------------------------------------
@@ -358,7 +354,7 @@ def test_all_black_or_white_frame(tracking_odo, value):
     assert odo.finish().stats["reinitialisations"] == 0
     assert [fr.index for fr in res.not_placed] == [30]
     a = ate(seq.ground_truth, res.trajectory, align="sim3")
-    assert a.rmse < 0.02 * _path_length(seq.ground_truth) + 0.005
+    assert a.rmse < 0.02 * seq.ground_truth.path_length + 0.005
 
 
 def test_depth_full_of_nan(tracking_odo):

@@ -10,12 +10,8 @@ from mambavo.train import TrainConfig, WindowModel
 from mambavo.train.trainer import default_weights_path
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# The small networks are timed and compared on one thread (results do not depend on it).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _checkpoint(path, corr_radius=2):

@@ -14,12 +14,8 @@ from mambavo.train.model import WindowModel
 from mambavo.train.trainer import Trainer, init_weights
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# The small networks are timed and compared on one thread (results do not depend on it).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _tiny(corr=0, **over):

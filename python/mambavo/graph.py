@@ -546,13 +546,13 @@ class PointFrameGraph:
                       outlier_px: float = 3.0, fixed_scale: bool = True,
                       min_parallax_deg: Optional[float] = 1.0,
                       immature_weight: float = 1.0,
-                      depth_sigma: Optional[float] = None) -> BAReport:
+                      depth_sigma: float = 0.0) -> BAReport:
         """Window BA (Rust); writes back poses and inverse depths, prunes outliers.
 
         ``depth_sigma``: relative standard deviation of a depth input; points created from
         depth then keep a prior ``½ (ρ − ρ₀)² / (σ ρ₀)²`` on their inverse depth (in the
         units of a 1-px observation), so the window cannot trade the sensor's metric depth
-        for a better fit of low-parallax noise. None: depth only initialises points."""
+        for a better fit of low-parallax noise. 0: depth only initialises points."""
         from .solvers import bundle_adjust
 
         nfix_req = n_fixed if fixed_scale else 1
@@ -572,13 +572,13 @@ class PointFrameGraph:
             ew[~self.mature[prob["e_slot"]]] *= immature_weight
         w = np.repeat(ew[:, None], 2, axis=1)
         prior = {}
-        if depth_sigma is not None and depth_sigma > 0:
+        if depth_sigma > 0:
             rho0 = self.depth_prior[pts]
             has = np.isfinite(rho0) & (rho0 > 0)
             if has.any():
                 wp = np.zeros(len(pts))
                 wp[has] = 1.0 / (depth_sigma * rho0[has]) ** 2
-                prior = dict(depth_prior=np.where(has, rho0, 0.0), depth_prior_weight=wp)
+                prior = dict(depth_prior=rho0, depth_prior_weight=wp)  # NaN where w = 0
         try:
             res = bundle_adjust(poses, self.K, prob["e_pt"], prob["e_fr"], prob["e_uv"], w,
                                 n_fixed=nfix, huber=float(huber_px),

@@ -1099,7 +1099,7 @@ class Odometry:
                            n_fixed=bc.n_fixed, outlier_px=bc.outlier_px,
                            min_parallax_deg=mc.min_parallax_deg,
                            immature_weight=mc.immature_weight,
-                           depth_sigma=mc.depth_sigma or None)
+                           depth_sigma=mc.depth_sigma)
             g.points_from_depth(rec.index, mc.min_depth, mc.max_depth)
             if bc.refine_before_triangulation:
                 # Refine the new keyframe's pose with the window first, so that the new

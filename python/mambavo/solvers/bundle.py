@@ -146,7 +146,7 @@ def bundle_adjust(
         if depth_prior.shape == depth_prior_weight.shape:
             # Unweighted entries carry no measurement: NaN there is allowed.
             depth_prior = np.where(depth_prior_weight > 0, depth_prior, 0.0)
-        kwargs["depth_prior"] = as_float64(depth_prior, "depth_prior")
+        kwargs["depth_prior"] = depth_prior
         kwargs["depth_prior_weight"] = depth_prior_weight
     out = _core.bundle_adjust(
         poses_cw,
