@@ -20,6 +20,17 @@ fn bench_ba(c: &mut Criterion) {
         c.bench_function(&format!("window{n}_world_10_iterations"), |b| {
             b.iter(|| ba::solve(black_box(&world), &ten).unwrap())
         });
+        // Ten fused linearisation passes (residuals, Jacobians, point and pair sums) and the set-up.
+        c.bench_function(&format!("window{n}_linearize"), |b| {
+            b.iter(|| ba::repeat_linearization(black_box(&start), 10))
+        });
+        let world_edges: Vec<_> = world.edges.iter().map(|e| (e.point, e.frame, e.frame)).collect();
+        c.bench_function(&format!("window{n}_world_structure"), |b| {
+            b.iter(|| ba::schur::Structure::new(n, 2, world.points.len(), black_box(&world_edges)))
+        });
+        c.bench_function(&format!("window{n}_world_linearize"), |b| {
+            b.iter(|| ba::repeat_linearization(black_box(&world), 10))
+        });
     }
     let (_, start) = synthetic::global(200, 20000, 1.0, 2);
     let mut group = c.benchmark_group("global");

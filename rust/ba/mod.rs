@@ -1,6 +1,7 @@
 //! Window and global bundle adjustment: Levenberg–Marquardt on the Schur-reduced system
 //! (paper §3.2, eq. 8: min Σ ‖Π(T_τ, P_i) − (p_τ^i + Δp_τ^i)‖²_w).
 
+pub mod lanes;
 pub mod linear;
 pub mod linearize;
 pub mod problem;
@@ -126,7 +127,9 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         }
         Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
     };
-    let ctx = Context { st: &st, problem, opts, host, pixel };
+    let bearing: Vec<Vector3<f64>> =
+        host.iter().zip(pixel).map(|(&h, uv)| problem.intrinsics[h].bearing(uv.x, uv.y)).collect();
+    let ctx = Context { st: &st, problem, opts, host, pixel, bearing: &bearing };
     let mut poses = problem.poses.clone();
     let mut ws = Workspace::<D>::take(&st, use_dense(&st, opts.linear_solver));
     let Workspace { lin, cand: cand_lin, dense } = &mut ws;
@@ -272,5 +275,33 @@ fn export_jacobians<const D: usize>(st: &Structure, lins: &[EdgeLin], rel: &[Rel
         d_host,
         d_target: lins.iter().map(|l| row_major(&l.d_target)).collect(),
         d_point: lins.iter().flat_map(|l| l.d_point[..2 * D].to_vec()).collect(),
+    }
+}
+
+/// Runs the fused linearisation pass `repeats` times at the problem's start (the per-pass
+/// cost the criterion bench `*_linearize` measures); returns the cost of the last pass.
+#[doc(hidden)]
+pub fn repeat_linearization(problem: &Problem, repeats: usize) -> f64 {
+    fn go<const D: usize>(problem: &Problem, repeats: usize) -> f64 {
+        let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem));
+        let (host, pixel, x): (&[usize], &[nalgebra::Vector2<f64>], Vec<SVector<f64, D>>) = match &problem.points {
+            Points::InverseDepth { host, pixel, inverse_depth } => {
+                (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
+            }
+            Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
+        };
+        let bearing: Vec<Vector3<f64>> =
+            host.iter().zip(pixel).map(|(&h, uv)| problem.intrinsics[h].bearing(uv.x, uv.y)).collect();
+        let opts = Options::default();
+        let ctx = Context { st: &st, problem, opts: &opts, host, pixel, bearing: &bearing };
+        let mut lin = schur::Linearization::<D>::new(&st);
+        for _ in 0..repeats {
+            lin.compute(&ctx, &problem.poses, &x);
+        }
+        lin.cost
+    }
+    match problem.points {
+        Points::InverseDepth { .. } => go::<1>(problem, repeats),
+        Points::World(_) => go::<3>(problem, repeats),
     }
 }
