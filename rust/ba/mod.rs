@@ -1,7 +1,6 @@
 //! Window and global bundle adjustment: Levenberg–Marquardt on the Schur-reduced system
 //! (paper §3.2, eq. 8: min Σ ‖Π(T_τ, P_i) − (p_τ^i + Δp_τ^i)‖²_w).
 
-pub mod lanes;
 pub mod linear;
 pub mod linearize;
 pub mod problem;
@@ -127,9 +126,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         }
         Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
     };
-    let bearing: Vec<Vector3<f64>> =
-        host.iter().zip(pixel).map(|(&h, uv)| problem.intrinsics[h].bearing(uv.x, uv.y)).collect();
-    let ctx = Context { st: &st, problem, opts, host, pixel, bearing: &bearing };
+    let ctx = Context { st: &st, problem, opts, host, pixel };
     let mut poses = problem.poses.clone();
     let mut ws = Workspace::<D>::take(&st, use_dense(&st, opts.linear_solver));
     let Workspace { lin, cand: cand_lin, dense } = &mut ws;
@@ -290,10 +287,8 @@ pub fn repeat_linearization(problem: &Problem, repeats: usize) -> f64 {
             }
             Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
         };
-        let bearing: Vec<Vector3<f64>> =
-            host.iter().zip(pixel).map(|(&h, uv)| problem.intrinsics[h].bearing(uv.x, uv.y)).collect();
         let opts = Options::default();
-        let ctx = Context { st: &st, problem, opts: &opts, host, pixel, bearing: &bearing };
+        let ctx = Context { st: &st, problem, opts: &opts, host, pixel };
         let mut lin = schur::Linearization::<D>::new(&st);
         for _ in 0..repeats {
             lin.compute(&ctx, &problem.poses, &x);

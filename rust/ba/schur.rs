@@ -16,16 +16,15 @@
 //! fixed (point, edge) order. Small problems run the same chunks serially (rayon's overhead
 //! is then larger than the work), so the result is bitwise independent of the thread count.
 
-use super::lanes::{edge_batch, BatchIn, BatchOut, PairSums, LANES};
 use super::problem::{Options, Problem};
-use crate::camera::RelativePose;
+use crate::camera::{pose_jacobian, RelativePose};
 use crate::lie::SE3;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt;
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Conj, MatMut, MatRef, Par};
-use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
+use nalgebra::{Matrix2x3, SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
 use std::ops::Range;
 
@@ -110,16 +109,6 @@ pub struct Structure {
     pub edge_pair: Vec<usize>,
     /// Fixed chunks of points for the per-point passes.
     pub chunks: Vec<Range<usize>>,
-    /// The edges of each chunk grouped by pair: chunk c owns `runs[run_offsets[c]..
-    /// run_offsets[c + 1]]`, each run `(pair, range into run_edges)`, and `run_edges` holds
-    /// `point_edges` positions, in edge order within a run.
-    pub run_offsets: Vec<usize>,
-    pub runs: Vec<(usize, Range<usize>)>,
-    pub run_edges: Vec<u32>,
-    /// Per `run_edges` entry: bit 0 set when it is the first (in that order) to touch its
-    /// point's target-slot E block, bit 1 the same for the host slot; the pass then stores
-    /// instead of adding, and E needs no zeroing.
-    pub run_first: Vec<u8>,
     /// Whether the per-point passes run on the rayon pool.
     pub parallel: bool,
 }
@@ -207,57 +196,8 @@ impl Structure {
             }
         }
         let per_chunk = (CHUNK_EDGES * n_points).div_ceil(edges.len().max(1)).max(16);
-        let chunks: Vec<Range<usize>> = (0..n_points.div_ceil(per_chunk))
+        let chunks = (0..n_points.div_ceil(per_chunk))
             .map(|c| c * per_chunk..((c + 1) * per_chunk).min(n_points))
-            .collect();
-        // Group each chunk's edges by pair (a counting sort, stable within a pair).
-        let mut run_offsets = vec![0];
-        let mut runs = Vec::new();
-        let mut run_edges = Vec::with_capacity(point_edge_refs.len());
-        let mut count = vec![0usize; pairs.len()];
-        for r in &chunks {
-            let span = point_edges.offsets[r.start]..point_edges.offsets[r.end];
-            let mut used = Vec::new();
-            for pe in span.clone() {
-                let p = point_edge_refs[pe].pair as usize;
-                if count[p] == 0 {
-                    used.push(p);
-                }
-                count[p] += 1;
-            }
-            used.sort_unstable();
-            let base = run_edges.len();
-            let mut at = base;
-            for &p in &used {
-                runs.push((p, at..at + count[p]));
-                at += count[p];
-                count[p] = at - count[p]; // now the write cursor of pair p
-            }
-            run_edges.resize(at, 0);
-            for pe in span {
-                let p = point_edge_refs[pe].pair as usize;
-                run_edges[count[p]] = pe as u32;
-                count[p] += 1;
-            }
-            for &p in &used {
-                count[p] = 0;
-            }
-            run_offsets.push(runs.len());
-        }
-        let mut touched = vec![false; point_slots.items.len()];
-        let run_first = run_edges
-            .iter()
-            .map(|&pe| {
-                let er = point_edge_refs[pe as usize];
-                let base = point_slots.offsets[edges[er.edge as usize].0];
-                let mut flags = 0;
-                for (bit, slot) in [(1, er.target_slot), (2, er.host_slot)] {
-                    if slot != NONE && !std::mem::replace(&mut touched[base + slot as usize], true) {
-                        flags |= bit;
-                    }
-                }
-                flags
-            })
             .collect();
         Structure {
             n_free,
@@ -270,10 +210,6 @@ impl Structure {
             pairs,
             edge_pair,
             chunks,
-            run_offsets,
-            runs,
-            run_edges,
-            run_first,
             parallel: runs_parallel(edges.len()),
         }
     }
@@ -311,6 +247,20 @@ fn split_at_ends<T>(mut s: &mut [T], ends: impl Iterator<Item = usize>) -> Vec<&
         at = end;
     }
     out
+}
+
+/// Huber on the whitened squared norm s: returns (ρ(s), ρ'(s)).
+#[inline]
+fn huber(s: f64, delta: f64) -> (f64, f64) {
+    if delta == f64::INFINITY {
+        return (s, 1.0);
+    }
+    let r = s.sqrt();
+    if r <= delta {
+        (s, 1.0)
+    } else {
+        (2.0 * delta * r - delta * delta, delta / r)
+    }
 }
 
 /// The lower triangle of a symmetric 6×6 block, column by column.
@@ -361,8 +311,6 @@ pub struct Context<'a> {
     /// Inverse depth: host frame and host pixel of each point (empty for world points).
     pub host: &'a [usize],
     pub pixel: &'a [Vector2<f64>],
-    /// Inverse depth: the bearing `K_h⁻¹ (u, v, 1)` of each point's host pixel.
-    pub bearing: &'a [Vector3<f64>],
 }
 
 impl<const D: usize> Linearization<D> {
@@ -428,12 +376,6 @@ impl<const D: usize> Linearization<D> {
 
     /// Linearises every edge at (`poses`, `x`) and accumulates the normal equations.
     pub fn compute(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
-        self.compute_with(ctx, poses, x, true);
-    }
-
-    /// `compute`, on the vector unit when `simd` (and the CPU has one) or on the portable
-    /// path; both give bitwise the same result.
-    pub fn compute_with(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>], simd: bool) {
         let st = ctx.st;
         for (r, &(h, t)) in self.rel.iter_mut().zip(&st.pairs) {
             if D == 1 {
@@ -457,11 +399,10 @@ impl<const D: usize> Linearization<D> {
             .zip(split_at_ends(&mut self.robust, ends().map(|k| st.point_edges.offsets[k])))
             .zip(split_at_ends(&mut self.active, ends().map(|k| st.point_edges.offsets[k])))
             .zip(self.partial.iter_mut())
-            .enumerate()
-            .map(|(chunk, (((((((_, c), g), e), res), rob), act), part))| (chunk, c, g, e, res, rob, act, part))
+            .map(|(((((((r, c), g), e), res), rob), act), part)| (r, c, g, e, res, rob, act, part))
             .collect();
-        for_each(items, st.parallel, |(chunk, c, g, e, res, rob, act, part)| {
-            linearize_chunk::<D>(ctx, x, rel, chunk, c, g, e, res, rob, act, part, simd);
+        for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
+            linearize_chunk::<D>(ctx, x, rel, range, c, g, e, res, rob, act, part);
         });
         self.cost = self.partial.iter().map(|p| p.1).sum();
         self.n_active = self.partial.iter().map(|p| p.2).sum();
@@ -520,65 +461,13 @@ impl<const D: usize> Linearization<D> {
     }
 }
 
-/// The fused per-point pass over one chunk of points, on the widest vector unit available
-/// (the arithmetic is the same instructions' IEEE results on every path).
+/// The fused per-point pass over one chunk of points.
 #[allow(clippy::too_many_arguments)]
 fn linearize_chunk<const D: usize>(
     ctx: &Context,
     x: &[SVector<f64, D>],
     rel: &[RelativePose],
-    chunk: usize,
-    c_out: &mut [SMatrix<f64, D, D>],
-    g_out: &mut [SVector<f64, D>],
-    e_out: &mut [SMatrix<f64, 6, D>],
-    res_out: &mut [Vector2<f64>],
-    rob_out: &mut [f64],
-    act_out: &mut [bool],
-    part: &mut ChunkSums,
-    simd: bool,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if simd && std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { linearize_chunk_avx2::<D>(ctx, x, rel, chunk, c_out, g_out, e_out, res_out, rob_out, act_out, part) };
-            return;
-        }
-    }
-    let _ = simd;
-    linearize_chunk_body::<D>(ctx, x, rel, chunk, c_out, g_out, e_out, res_out, rob_out, act_out, part);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-fn linearize_chunk_avx2<const D: usize>(
-    ctx: &Context,
-    x: &[SVector<f64, D>],
-    rel: &[RelativePose],
-    chunk: usize,
-    c_out: &mut [SMatrix<f64, D, D>],
-    g_out: &mut [SVector<f64, D>],
-    e_out: &mut [SMatrix<f64, 6, D>],
-    res_out: &mut [Vector2<f64>],
-    rob_out: &mut [f64],
-    act_out: &mut [bool],
-    part: &mut ChunkSums,
-) {
-    linearize_chunk_body::<D>(ctx, x, rel, chunk, c_out, g_out, e_out, res_out, rob_out, act_out, part);
-}
-
-/// Runs the chunk's edges pair by pair (`Structure::runs`), `LANES` at a time: the pair's
-/// rotation, translation and intrinsics are the same for every lane, its A and J_tᵀ W r
-/// sums stay in lane accumulators, and only the point's pieces (C, g, E) are scattered per
-/// edge. Summation orders depend only on the structure.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn linearize_chunk_body<const D: usize>(
-    ctx: &Context,
-    x: &[SVector<f64, D>],
-    rel: &[RelativePose],
-    chunk: usize,
+    range: Range<usize>,
     c_out: &mut [SMatrix<f64, D, D>],
     g_out: &mut [SVector<f64, D>],
     e_out: &mut [SMatrix<f64, 6, D>],
@@ -588,137 +477,106 @@ fn linearize_chunk_body<const D: usize>(
     part: &mut ChunkSums,
 ) {
     let (st, problem, opts) = (ctx.st, ctx.problem, ctx.opts);
-    let range = st.chunks[chunk].clone();
     let (pairs, cost, n_active) = part;
     pairs.fill(([0.0; 21], Vector6::zeros()));
+    *cost = 0.0;
     *n_active = 0;
-    c_out.fill(SMatrix::zeros());
-    g_out.fill(SVector::zeros());
     let slot0 = st.point_slots.offsets[range.start];
     let pe0 = st.point_edges.offsets[range.start];
-    let mut inp = BatchIn::default();
-    let mut out = BatchOut::default();
-    let mut lane_pe = [0usize; LANES];
-    *cost = 0.0;
-    for (pair, run) in &st.runs[st.run_offsets[chunk]..st.run_offsets[chunk + 1]] {
-        let rp = &rel[*pair];
-        let (h, t) = st.pairs[*pair];
-        let kt = &problem.intrinsics[t];
-        for i in 0..3 {
-            for j in 0..3 {
-                inp.r[3 * i + j] = [rp.rotation[(i, j)]; LANES];
-            }
-            inp.t[i] = [rp.translation[i]; LANES];
-        }
-        (inp.fx, inp.fy, inp.cx, inp.cy) = ([kt.fx; LANES], [kt.fy; LANES], [kt.cx; LANES], [kt.cy; LANES]);
-        // Inverse-depth edges observed in their own host carry no information.
-        let pair_usable = D == 3 || h != t;
-        let mut sums = PairSums::zero();
-        let edges = &st.run_edges[run.clone()];
-        let firsts = &st.run_first[run.clone()];
-        for (batch, first) in edges.chunks(LANES).zip(firsts.chunks(LANES)) {
-            let n = batch.len();
-            for l in 0..LANES {
-                if l >= n {
-                    inp.usable[l] = 0.0;
-                    continue;
-                }
-                let pe = batch[l] as usize;
-                lane_pe[l] = pe;
-                let edge = &problem.edges[st.point_edge_refs[pe].edge as usize];
-                let xk = &x[edge.point];
-                if D == 1 {
-                    let b = &ctx.bearing[edge.point];
-                    for i in 0..3 {
-                        inp.q[i][l] = b[i];
-                    }
-                    inp.s[l] = xk[0];
-                    inp.usable[l] = if pair_usable && xk[0] > 0.0 { 1.0 } else { 0.0 };
-                } else {
-                    for i in 0..3 {
-                        inp.q[i][l] = xk[i % D];
-                    }
-                    inp.usable[l] = 1.0;
-                }
-                inp.target[0][l] = edge.target.x;
-                inp.target[1][l] = edge.target.y;
-                inp.weight[0][l] = edge.weight.x;
-                inp.weight[1][l] = edge.weight.y;
-                inp.huber[l] = edge.huber;
-            }
-            edge_batch::<D>(&inp, &mut out, &mut sums, opts.min_depth, opts.max_residual);
-            for l in 0..n {
-                let pe = lane_pe[l];
-                let i = pe - pe0;
-                let er = st.point_edge_refs[pe];
-                let kp = problem.edges[er.edge as usize].point;
-                let active = out.active[l];
-                let residual = Vector2::new(out.residual[0][l], out.residual[1][l]);
-                res_out[i] = if out.finite[l] { residual } else { Vector2::zeros() };
-                rob_out[i] = if active { out.robust[l] } else { 0.0 };
-                act_out[i] = active;
-                // E blocks: inactive lanes carry u = 0, which still initialises a block.
-                let e = &mut e_out[st.point_slots.offsets[kp] - slot0..st.point_slots.offsets[kp + 1] - slot0];
-                let u = || SMatrix::<f64, 6, D>::from_fn(|rr, cc| out.u[6 * cc + rr][l]);
-                if er.target_slot != NONE {
-                    let et = &mut e[er.target_slot as usize];
-                    if first[l] & 1 != 0 {
-                        *et = u();
-                    } else if active {
-                        *et += u();
-                    }
-                }
-                if er.host_slot != NONE {
-                    let eh = &mut e[er.host_slot as usize];
-                    if first[l] & 2 != 0 {
-                        *eh = -(rp.adjoint.transpose() * u());
-                    } else if active {
-                        *eh -= rp.adjoint.transpose() * u();
-                    }
-                }
-                if !active {
-                    continue;
-                }
-                *n_active += 1;
-                let c = &mut c_out[kp - range.start];
-                let mut idx = 0;
-                for cc in 0..D {
-                    for rr in cc..D {
-                        c[(rr, cc)] += out.c[idx][l];
-                        idx += 1;
-                    }
-                }
-                let g = &mut g_out[kp - range.start];
-                for cc in 0..D {
-                    g[cc] += out.g[cc][l];
-                }
-            }
-        }
-        let (a, gg) = &mut pairs[*pair];
-        for (o, acc) in a.iter_mut().zip(&sums.a) {
-            *o = acc.iter().sum();
-        }
-        for (o, acc) in gg.iter_mut().zip(&sums.gg) {
-            *o = acc.iter().sum();
-        }
-        *cost += sums.cost.iter().sum::<f64>();
-    }
     for k in range.clone() {
-        let c = &mut c_out[k - range.start];
-        for cc in 0..D {
-            for rr in cc + 1..D {
-                c[(cc, rr)] = c[(rr, cc)];
+        let e = &mut e_out[st.point_slots.offsets[k] - slot0..st.point_slots.offsets[k + 1] - slot0];
+        e.fill(SMatrix::zeros());
+        let mut c = SMatrix::<f64, D, D>::zeros();
+        let mut g = SVector::<f64, D>::zeros();
+        let xk = x[k];
+        let (host, bearing) = if D == 1 {
+            let h = ctx.host[k];
+            (h, problem.intrinsics[h].bearing(ctx.pixel[k].x, ctx.pixel[k].y))
+        } else {
+            (usize::MAX, Vector3::zeros())
+        };
+        for pe in st.point_edges.range(k) {
+            let er = st.point_edge_refs[pe];
+            let edge = &problem.edges[er.edge as usize];
+            let kt = &problem.intrinsics[edge.frame];
+            let rp = &rel[er.pair as usize];
+            let (pc, scale, depth_ok) = if D == 1 {
+                let rho = xk[0];
+                let p = rp.rotation * bearing + rp.translation * rho;
+                (p, rho, host != edge.frame && rho > 0.0 && p.z > 0.0 && p.z / rho > opts.min_depth)
+            } else {
+                let p = rp.rotation * Vector3::new(xk[0], xk[1 % D], xk[2 % D]) + rp.translation;
+                (p, 1.0, p.z > opts.min_depth)
+            };
+            let iz = 1.0 / pc.z;
+            let (xn, yn) = (pc.x * iz, pc.y * iz);
+            let residual = Vector2::new(kt.fx * xn + kt.cx - edge.target.x, kt.fy * yn + kt.cy - edge.target.y);
+            let i = pe - pe0;
+            let finite = residual.x.is_finite() && residual.y.is_finite();
+            let too_far = opts.max_residual < f64::INFINITY && residual.norm() > opts.max_residual;
+            if !(depth_ok && finite) || too_far {
+                res_out[i] = if finite { residual } else { Vector2::zeros() };
+                rob_out[i] = 0.0;
+                act_out[i] = false;
+                continue;
             }
+            let s = edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y;
+            let (rho_s, drho) = huber(s, edge.huber);
+            res_out[i] = residual;
+            rob_out[i] = drho;
+            act_out[i] = true;
+            *cost += 0.5 * rho_s;
+            *n_active += 1;
+            let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
+
+            let jt = pose_jacobian(kt, &pc, scale);
+            let dpi = Matrix2x3::new(kt.fx * iz, 0.0, -kt.fx * xn * iz, 0.0, kt.fy * iz, -kt.fy * yn * iz);
+            let jp: SMatrix<f64, 2, D> = if D == 1 {
+                let d = dpi * rp.translation;
+                SMatrix::from_fn(|r, _| d[r])
+            } else {
+                let d = dpi * rp.rotation;
+                SMatrix::from_fn(|r, cc| d[(r, cc)])
+            };
+            let mut wjp = jp;
+            for cc in 0..D {
+                wjp[(0, cc)] *= w0;
+                wjp[(1, cc)] *= w1;
+            }
+            c += jp.transpose() * wjp;
+            g += wjp.transpose() * residual;
+            let u = jt.transpose() * wjp; // J_tᵀ W J_p, 6×D
+            if er.target_slot != NONE {
+                e[er.target_slot as usize] += u;
+            }
+            if er.host_slot != NONE {
+                e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
+            }
+            let (a, gg) = &mut pairs[er.pair as usize];
+            // The lower triangle only (A is symmetric), column by column.
+            let mut idx = 0;
+            for cc in 0..6 {
+                let (a0, a1) = (w0 * jt[(0, cc)], w1 * jt[(1, cc)]);
+                for r in cc..6 {
+                    a[idx] += a0 * jt[(0, r)] + a1 * jt[(1, r)];
+                    idx += 1;
+                }
+            }
+            let j0 = jt.row(0).transpose();
+            let j1 = jt.row(1).transpose();
+            *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
         }
         if D == 1 {
             if let Some(prior) = problem.depth_prior.get(k).filter(|d| d.weight > 0.0) {
                 // ½ w (ρ − ρ₀)²: one more row of J with Jacobian 1 on the point.
-                let r = x[k][0] - prior.inverse_depth;
+                let r = xk[0] - prior.inverse_depth;
                 c[(0, 0)] += prior.weight;
-                g_out[k - range.start][0] += prior.weight * r;
+                g[0] += prior.weight * r;
                 *cost += 0.5 * prior.weight * r * r;
             }
         }
+        c_out[k - range.start] = c;
+        g_out[k - range.start] = g;
     }
 }
 
@@ -1100,28 +958,17 @@ mod tests {
             }
             Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
         };
-        let bearing: Vec<Vector3<f64>> =
-            host.iter().zip(pixel).map(|(&h, uv)| problem.intrinsics[h].bearing(uv.x, uv.y)).collect();
-        let ctx = Context { st: &st, problem, opts, host, pixel, bearing: &bearing };
+        let ctx = Context { st: &st, problem, opts, host, pixel };
         let mut fast = Linearization::<D>::new(&st);
-        fast.compute_with(&ctx, &problem.poses, &x, true);
-        let mut portable = Linearization::<D>::new(&st);
-        portable.compute_with(&ctx, &problem.poses, &x, false);
-        // Bitwise equal on both paths.
-        assert_eq!(fast.cost.to_bits(), portable.cost.to_bits());
-        assert_eq!(fast.residual, portable.residual);
-        assert_eq!(fast.active, portable.active);
-        assert_eq!(fast.c, portable.c);
-        assert_eq!(fast.e, portable.e);
-        assert_eq!(fast.b, portable.b);
-        assert_eq!(fast.gp, portable.gp);
+        fast.compute(&ctx, &problem.poses, &x);
 
         let (h, g, cost, active) = reference(problem, &st, opts, D);
         let n6 = 6 * st.n_free;
-        let scale = h.amax();
-        let close = |a: f64, b: f64, what: &str| {
-            assert!((a - b).abs() <= 1e-11 * scale.max(1.0), "{what}: {a} vs {b}");
+        let (h_scale, g_scale) = (h.amax(), g.iter().fold(0.0f64, |m, v| m.max(v.abs())));
+        let close_to = |scale: f64| move |a: f64, b: f64, what: &str| {
+            assert!((a - b).abs() <= 1e-12 * scale, "{what}: {a} vs {b}");
         };
+        let (close, close_g) = (close_to(h_scale), close_to(g_scale));
         assert!((fast.cost - cost).abs() <= 1e-12 * cost, "cost {} vs {}", fast.cost, cost);
         let n_masked = active.iter().filter(|a| !**a).count();
         assert!(n_masked > 0 && 3 * n_masked < active.len(), "{n_masked} of {} edges masked", active.len());
@@ -1130,7 +977,7 @@ mod tests {
         }
         for k in 0..problem.points.len() {
             for a in 0..D {
-                close(fast.g[k][a], g[n6 + D * k + a], "g_k");
+                close_g(fast.g[k][a], g[n6 + D * k + a], "g_k");
                 for b in 0..D {
                     close(fast.c[k][(a, b)], h[(n6 + D * k + a, n6 + D * k + b)], "C_k");
                 }
@@ -1153,7 +1000,7 @@ mod tests {
                 }
             }
             for r in 0..6 {
-                close(fast.gp[6 * b + r], g[6 * b + r], "g_p");
+                close_g(fast.gp[6 * b + r], g[6 * b + r], "g_p");
             }
         }
     }
