@@ -20,26 +20,18 @@ import json
 import time
 import warnings
 from pathlib import Path
-from typing import Dict, List, Optional
-
-import numpy as np
+from typing import Dict, List
 
 from mambavo.data import load_sequence
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import ate
 from mambavo.odometry import Odometry
+from _paths import shared_sequences
 
 REAL = ["tartanair_189", "kitti06_0000-0050", "hololens_000"]
 MOTIONS = ["slow", "fast", "rotation"]
 
 
-def shared_sequences() -> Optional[Path]:
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data" / "sequences",
-                 here / "shared" / "data" / "sequences"):
-        if cand.is_dir():
-            return cand
-    return None
 
 
 def run_one(camera, frames, ground_truth, **overrides) -> Dict:

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _paths import shared_data
 
 
 def rss_mib() -> float:
@@ -62,9 +63,6 @@ def trim_heap() -> None:
             pass
 
 
-def shared_data() -> Path:
-    env = os.environ.get("MAMBAVO_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def time_tracking(camera, frames, frontend: str, warmup: int = 0):

@@ -36,9 +36,10 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
+from _paths import shared_sequences
 
 REAL = {"tartanair_189": 4, "kitti06_0000-0050": 1, "hololens_000": 6}   # name: frame gap
 THRESHOLDS = (5.0, 10.0, 20.0)
@@ -171,13 +172,6 @@ class CVMatcher:
 
 
 # --- data -----------------------------------------------------------------------------------
-def shared_sequences() -> Optional[Path]:
-    here = Path(__file__).resolve().parent.parent
-    for cand in (here.parent / "shared" / "data" / "sequences",
-                 here / "shared" / "data" / "sequences"):
-        if cand.is_dir():
-            return cand
-    return None
 
 
 def _poses(seq) -> np.ndarray:

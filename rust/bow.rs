@@ -18,6 +18,7 @@
 //!   in `docs/loop_closure.md`.
 
 use crate::error::{Error, Result};
+use crate::rng::SplitMix64;
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
@@ -639,33 +640,6 @@ impl Default for TrainOptions {
     }
 }
 
-/// SplitMix64: the per-node generator of the k-means++ seeding.
-#[derive(Clone, Debug)]
-pub struct SplitMix64(u64);
-
-impl SplitMix64 {
-    pub fn new(seed: u64) -> Self {
-        SplitMix64(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in `0..n` (n > 0), without modulo bias.
-    pub fn below(&mut self, n: u64) -> u64 {
-        let limit = u64::MAX - u64::MAX % n;
-        loop {
-            let x = self.next_u64();
-            if x < limit {
-                return x % n;
-            }
-        }
-    }
-}
-
 /// The generator of node `node` for training seed `seed`.
 fn node_rng(seed: u64, node: usize) -> SplitMix64 {
     let mut a = SplitMix64::new(seed ^ 0x6D61_6D62_6176_6F21);
@@ -859,7 +833,7 @@ fn assign_all(descs: &[Descriptor], centres: &[Descriptor], out: &mut [u32]) {
 fn kmajority(descs: &[Descriptor], k: usize, iterations: usize, rng: &mut SplitMix64) -> Vec<(Descriptor, Vec<u32>)> {
     let m = descs.len();
     // k-means++ seeding: D² sampling on Hamming distances (integer weights).
-    let mut centres = vec![descs[rng.below(m as u64) as usize]];
+    let mut centres = vec![descs[rng.below_exact(m as u64) as usize]];
     let mut dmin: Vec<u32> = vec![0; m];
     let update = |dmin: &mut [u32], c: &Descriptor, first: bool| {
         if m < PARALLEL_MIN {
@@ -876,7 +850,7 @@ fn kmajority(descs: &[Descriptor], k: usize, iterations: usize, rng: &mut SplitM
         if total == 0 {
             break;
         }
-        let r = rng.below(total);
+        let r = rng.below_exact(total);
         let mut acc = 0u64;
         let mut pick = m - 1;
         for (i, &d) in dmin.iter().enumerate() {
@@ -1069,7 +1043,7 @@ mod tests {
             let d: Vec<Descriptor> = (0..n)
                 .map(|_| if dense { [u64::MAX; 4] } else { [rng.next_u64(), rng.next_u64(), rng.next_u64(), rng.next_u64()] })
                 .collect();
-            let a: Vec<u32> = (0..n).map(|_| rng.below(k as u64) as u32).collect();
+            let a: Vec<u32> = (0..n).map(|_| rng.below_exact(k as u64) as u32).collect();
             let mut direct = vec![[0u32; 256]; k];
             for (x, &j) in d.iter().zip(&a) {
                 add_bits(&mut direct[j as usize], x);

@@ -11,6 +11,7 @@ pub mod keyframe;
 pub mod lie;
 pub mod pnp;
 pub mod posegraph;
+pub mod rng;
 pub mod twoview;
 
 #[cfg(feature = "python")]

@@ -64,6 +64,24 @@ pub fn solve_with(problem: &Problem, opts: &Options, damping: Damping) -> Result
     }
 }
 
+/// The problem's structure (the edges as (point, host pose, target pose)).
+pub(crate) fn structure(problem: &Problem) -> Structure {
+    Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem))
+}
+
+/// Inverse-depth points' hosts and host pixels (empty for world points) and the points as
+/// D-vectors at the problem's start.
+pub(crate) type StartState<'a, const D: usize> = (&'a [usize], &'a [nalgebra::Vector2<f64>], Vec<SVector<f64, D>>);
+
+pub(crate) fn start_state<const D: usize>(problem: &Problem) -> StartState<'_, D> {
+    match &problem.points {
+        Points::InverseDepth { host, pixel, inverse_depth } => {
+            (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
+        }
+        Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
+    }
+}
+
 fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
     problem
         .edges
@@ -119,13 +137,8 @@ impl Lambda {
 }
 
 fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> Result<Solution> {
-    let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem));
-    let (host, pixel, mut x): (&[usize], &[nalgebra::Vector2<f64>], Vec<SVector<f64, D>>) = match &problem.points {
-        Points::InverseDepth { host, pixel, inverse_depth } => {
-            (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
-        }
-        Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
-    };
+    let st = structure(problem);
+    let (host, pixel, mut x) = start_state::<D>(problem);
     let ctx = Context { st: &st, problem, opts, host, pixel };
     let mut poses = problem.poses.clone();
     let mut ws = Workspace::<D>::take(&st, use_dense(&st, opts.linear_solver));
@@ -280,13 +293,8 @@ fn export_jacobians<const D: usize>(st: &Structure, lins: &[EdgeLin], rel: &[Rel
 #[doc(hidden)]
 pub fn repeat_linearization(problem: &Problem, repeats: usize) -> f64 {
     fn go<const D: usize>(problem: &Problem, repeats: usize) -> f64 {
-        let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edge_poses(problem));
-        let (host, pixel, x): (&[usize], &[nalgebra::Vector2<f64>], Vec<SVector<f64, D>>) = match &problem.points {
-            Points::InverseDepth { host, pixel, inverse_depth } => {
-                (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
-            }
-            Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
-        };
+        let st = structure(problem);
+        let (host, pixel, x) = start_state::<D>(problem);
         let opts = Options::default();
         let ctx = Context { st: &st, problem, opts: &opts, host, pixel };
         let mut lin = schur::Linearization::<D>::new(&st);

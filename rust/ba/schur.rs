@@ -940,24 +940,8 @@ mod tests {
     }
 
     fn check<const D: usize>(problem: &Problem, opts: &Options) {
-        let edges: Vec<_> = problem
-            .edges
-            .iter()
-            .map(|e| {
-                let host = match &problem.points {
-                    Points::InverseDepth { host, .. } => host[e.point],
-                    Points::World(_) => e.frame,
-                };
-                (e.point, host, e.frame)
-            })
-            .collect();
-        let st = Structure::new(problem.poses.len(), problem.n_fixed, problem.points.len(), &edges);
-        let (host, pixel, x): (&[usize], &[Vector2<f64>], Vec<SVector<f64, D>>) = match &problem.points {
-            Points::InverseDepth { host, pixel, inverse_depth } => {
-                (host, pixel, inverse_depth.iter().map(|&z| SVector::from_element(z)).collect())
-            }
-            Points::World(p) => (&[], &[], p.iter().map(|p| SVector::from_fn(|i, _| p[i])).collect()),
-        };
+        let st = crate::ba::structure(problem);
+        let (host, pixel, x) = crate::ba::start_state::<D>(problem);
         let ctx = Context { st: &st, problem, opts, host, pixel };
         let mut fast = Linearization::<D>::new(&st);
         fast.compute(&ctx, &problem.poses, &x);

@@ -29,7 +29,7 @@ use crate::error::{Error, Result};
 use crate::lie::SE3;
 use nalgebra::{Vector2, Vector3};
 
-pub use ransac::{chance_inliers, Rng};
+pub use ransac::{chance_inliers, sampler};
 
 /// Outcome of a robust solve.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

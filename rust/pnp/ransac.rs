@@ -6,43 +6,12 @@ use super::refine::{Correspondences, Loss};
 use super::{PnpOptions, PnpResult, Status};
 use crate::camera::Pinhole;
 use crate::lie::{SE3, SO3};
+use crate::rng::SplitMix64;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 
-/// SplitMix64 (Steele, Lea & Flood 2014): small, fast and good enough to draw samples.
-#[derive(Clone, Debug)]
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Rng(seed ^ 0x6A09_E667_F3BC_C908)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (Lemire's multiply-shift; the bias is below 2⁻³² for n < 2³²).
-    pub fn below(&mut self, n: usize) -> usize {
-        ((self.next_u64() as u128 * n as u128) >> 64) as usize
-    }
-
-    /// `K` distinct indices in `0..n` (n ≥ K).
-    pub fn sample<const K: usize>(&mut self, n: usize) -> [usize; K] {
-        let mut out = [0usize; K];
-        let mut k = 0;
-        while k < K {
-            let c = self.below(n);
-            if !out[..k].contains(&c) {
-                out[k] = c;
-                k += 1;
-            }
-        }
-        out
-    }
+/// The sampler of a RANSAC loop with seed `seed` (SplitMix64 with a salted state).
+pub fn sampler(seed: u64) -> SplitMix64 {
+    SplitMix64::new(seed ^ 0x6A09_E667_F3BC_C908)
 }
 
 /// Samples needed to draw one all-inlier sample of size `s` with probability `confidence`
@@ -187,7 +156,7 @@ pub(super) fn solve(
     let bearings: Vec<Vector3<f64>> =
         data.normalized.iter().map(|q| Vector3::new(q[0], q[1], 1.0)).collect();
 
-    let mut rng = Rng::new(opts.seed);
+    let mut rng = sampler(opts.seed);
     let mut candidates: Vec<Candidate> = Vec::with_capacity(4);
     let mut best: Option<SE3> = None;
     let mut best_cost = f64::INFINITY;
@@ -264,16 +233,6 @@ pub(super) fn solve(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn rng_is_reproducible_and_in_range() {
-        let (mut a, mut b) = (Rng::new(7), Rng::new(7));
-        for _ in 0..1000 {
-            let s = a.sample::<3>(10);
-            assert_eq!(s, b.sample::<3>(10));
-            assert!(s.iter().all(|&i| i < 10) && s[0] != s[1] && s[1] != s[2] && s[0] != s[2]);
-        }
-    }
 
     #[test]
     fn iteration_count_matches_the_formula() {

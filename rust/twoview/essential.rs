@@ -7,7 +7,7 @@
 use super::five_point::five_point;
 use super::Views;
 use crate::lie::{hat, SO3};
-use crate::pnp::ransac::{required_iterations, Rng};
+use crate::pnp::ransac::{required_iterations, sampler};
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 /// A relative pose `x₂ = R x₁ + t` with |t| = 1.
@@ -268,7 +268,7 @@ const FINAL_ITERATIONS: usize = 20;
 
 pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
     let n = v.len();
-    let mut rng = Rng::new(s.seed);
+    let mut rng = sampler(s.seed);
     let mut es: Vec<Matrix3<f64>> = Vec::with_capacity(10);
     let mut best: Option<Motion> = None;
     let mut best_cost = f64::INFINITY;

@@ -6,7 +6,7 @@
 use super::essential::Motion;
 use super::five_point::null_space;
 use super::Views;
-use crate::pnp::ransac::{required_iterations, Rng};
+use crate::pnp::ransac::{required_iterations, sampler};
 use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector2, Vector3};
 
 /// Squared transfer errors (pixels²) of correspondence `i`: image 2 under `h`, image 1
@@ -140,7 +140,7 @@ pub struct HomographyFit {
 
 pub fn ransac(v: &Views, s: &super::essential::RansacSettings) -> HomographyFit {
     let n = v.len();
-    let mut rng = Rng::new(s.seed);
+    let mut rng = sampler(s.seed);
     let mut best: Option<Matrix3<f64>> = None;
     let mut best_cost = f64::INFINITY;
     let mut needed = s.max_iterations;

@@ -5,97 +5,10 @@ first (se(3) ``[ρ, φ]``, sim(3) ``[ρ, φ, σ]``). The Rust twin is ``rust/lie
 ``rust/camera.rs``.
 """
 
-from .projection import project_inverse_depth, project_points
-from .se3 import (
-    se3_act,
-    se3_ad,
-    se3_adjoint,
-    se3_compose,
-    se3_exp,
-    se3_from_matrix,
-    se3_hat,
-    se3_inverse,
-    se3_left_jacobian,
-    se3_left_jacobian_inv,
-    se3_log,
-    se3_matrix,
-    se3_right_jacobian,
-    se3_right_jacobian_inv,
-)
-from .sim3 import (
-    sim3_act,
-    sim3_ad,
-    sim3_adjoint,
-    sim3_compose,
-    sim3_exp,
-    sim3_hat,
-    sim3_inverse,
-    sim3_left_jacobian,
-    sim3_left_jacobian_inv,
-    sim3_log,
-    sim3_matrix,
-    sim3_right_jacobian,
-    sim3_right_jacobian_inv,
-)
-from .so3 import (
-    so3_act,
-    so3_adjoint,
-    so3_compose,
-    so3_exp,
-    so3_from_matrix,
-    so3_hat,
-    so3_inverse,
-    so3_left_jacobian,
-    so3_left_jacobian_inv,
-    so3_log,
-    so3_matrix,
-    so3_right_jacobian,
-    so3_right_jacobian_inv,
-    so3_vee,
-)
+from . import projection, se3, sim3, so3
+from .projection import *  # noqa: F403 (each module's __all__ is its public API)
+from .se3 import *  # noqa: F403
+from .sim3 import *  # noqa: F403
+from .so3 import *  # noqa: F403
 
-__all__ = [
-    "so3_hat",
-    "so3_vee",
-    "so3_exp",
-    "so3_log",
-    "so3_compose",
-    "so3_inverse",
-    "so3_act",
-    "so3_matrix",
-    "so3_from_matrix",
-    "so3_adjoint",
-    "so3_left_jacobian",
-    "so3_right_jacobian",
-    "so3_left_jacobian_inv",
-    "so3_right_jacobian_inv",
-    "se3_hat",
-    "se3_ad",
-    "se3_exp",
-    "se3_log",
-    "se3_compose",
-    "se3_inverse",
-    "se3_act",
-    "se3_matrix",
-    "se3_from_matrix",
-    "se3_adjoint",
-    "se3_left_jacobian",
-    "se3_right_jacobian",
-    "se3_left_jacobian_inv",
-    "se3_right_jacobian_inv",
-    "sim3_hat",
-    "sim3_ad",
-    "sim3_exp",
-    "sim3_log",
-    "sim3_compose",
-    "sim3_inverse",
-    "sim3_act",
-    "sim3_matrix",
-    "sim3_adjoint",
-    "sim3_left_jacobian",
-    "sim3_right_jacobian",
-    "sim3_left_jacobian_inv",
-    "sim3_right_jacobian_inv",
-    "project_points",
-    "project_inverse_depth",
-]
+__all__ = [*so3.__all__, *se3.__all__, *sim3.__all__, *projection.__all__]
