@@ -163,8 +163,9 @@ def test_amp_options():
 
 
 def test_amp_matcher_path_equals_the_matcher_in_float32():
-    """The AMP path's float32 coordinate stages are SemiDenseMatcher.forward's: with
-    autocast switched off they give its output exactly (guards the copy in _match)."""
+    """The AMP path (layers under autocast, SemiDenseMatcher's coordinate stages cast to
+    float32 with autocast off) gives the float32 matcher's output exactly when autocast
+    itself is switched off: the casts change nothing for float32 maps."""
     import contextlib
 
     from mambavo.nets.losses import build_targets

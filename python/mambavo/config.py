@@ -47,8 +47,8 @@ def _positive(obj: Any, *names: str) -> None:
 def _non_negative(obj: Any, *names: str) -> None:
     for n in names:
         v = getattr(obj, n)
-        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
-               f"{type(obj).__name__}.{n}", "a number >= 0", v)
+        _check(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+               and v >= 0, f"{type(obj).__name__}.{n}", "a finite number >= 0", v)
 
 
 def _integers(obj: Any, *names: str) -> None:
@@ -205,11 +205,9 @@ class MappingConfig:
     def validate(self) -> None:
         _positive(self, "min_parallax_deg", "max_reprojection_px", "min_depth", "max_depth",
                   "immature_weight")
+        _non_negative(self, "depth_sigma")
         _check(self.max_depth > self.min_depth, "mapping.max_depth", "> mapping.min_depth",
                self.max_depth)
-        _check(isinstance(self.depth_sigma, (int, float)) and not isinstance(self.depth_sigma, bool)
-               and math.isfinite(self.depth_sigma) and self.depth_sigma >= 0,
-               "mapping.depth_sigma", "a finite number >= 0", self.depth_sigma)
 
 
 @dataclass

@@ -82,7 +82,8 @@ pub(crate) fn start_state<const D: usize>(problem: &Problem) -> StartState<'_, D
     }
 }
 
-fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
+/// Each edge as (point, host pose, target pose); host == target for world points.
+pub(crate) fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
     problem
         .edges
         .iter()

@@ -896,11 +896,7 @@ mod tests {
         let mut g = vec![0.0; size];
         let mut cost = 0.0;
         let mut active = Vec::new();
-        for e in &problem.edges {
-            let host = match &problem.points {
-                Points::InverseDepth { host, .. } => host[e.point],
-                Points::World(_) => e.frame,
-            };
+        for (e, &(_, host, _)) in problem.edges.iter().zip(&crate::ba::edge_poses(problem)) {
             let rel = (d == 1).then(|| RelativePose::new(&problem.poses[host], &problem.poses[e.frame]));
             let lin = linearize_edge(&problem.poses, problem, &problem.points, e, rel.as_ref(), opts);
             active.push(lin.active);

@@ -64,6 +64,10 @@ class FeatureMap:
     def channels(self) -> int:
         return self.data.shape[1]
 
+    def float(self) -> "FeatureMap":
+        """This map with float32 data (itself when already float32; keeps the gradient)."""
+        return self if self.data.dtype == torch.float32 else FeatureMap(self.data.float(), self.stride)
+
 
 def cell_centers(h: int, w: int, stride: int, *, device=None, dtype=torch.float32) -> Tensor:
     """(h w, 2) pixel centres ``(u, v)`` of the cells of an ``h`` × ``w`` map, row-major."""

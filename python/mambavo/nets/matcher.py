@@ -273,14 +273,18 @@ class SemiDenseMatcher(nn.Module):
         c0, c1, conf, log_conf = self.coarse(f0, f1)
         fine0 = self.pyramid(c0, f0.x2, f0.x1)
         fine1 = self.pyramid(c1, f1.x2, f1.x1)
-        return self.select(conf, log_conf, fine0, fine1, hw0, hw1, batch, targets)
+        # Under a (bfloat16) autocast the layers above run in low precision; the coordinate
+        # stages always run in float32 (bfloat16's step is 0.5 px at 100 px).
+        with torch.autocast(device_type=conf.device.type, enabled=False):
+            return self._select(conf.float(), log_conf.float(), fine0.float(), fine1.float(),
+                                hw0, hw1, batch, targets)
 
-    def select(self, conf: Tensor, log_conf: Tensor, fine0: FeatureMap, fine1: FeatureMap,
-               hw0: Tuple[int, int], hw1: Tuple[int, int], batch: int, targets=None
-               ) -> MatcherOutput:
+    def _select(self, conf: Tensor, log_conf: Tensor, fine0: FeatureMap, fine1: FeatureMap,
+                hw0: Tuple[int, int], hw1: Tuple[int, int], batch: int, targets=None
+                ) -> MatcherOutput:
         """The coordinate stages after the networks: mutual nearest neighbours of the
         coarse confidences, fine (sub-pixel) refinement and, with ``targets``, the supervised
-        fine outputs. Mixed-precision callers pass float32 maps here."""
+        fine outputs."""
         with torch.no_grad():
             b, i, j = mutual_nearest(conf, self.cfg.threshold, self.cfg.border, hw0, hw1)
         p_r, p_t = self._refine(fine0, fine1, b, i, j, hw0[1], hw1[1])

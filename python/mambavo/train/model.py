@@ -99,11 +99,6 @@ def _expand_feats(f: BackboneFeatures, n: int) -> BackboneFeatures:
     return BackboneFeatures(*(t.expand(n, *t.shape[1:]) for t in (f.x1, f.x2, f.coarse)))
 
 
-def _float_map(f: FeatureMap) -> FeatureMap:
-    """``f`` with float32 data (a no-op for float32 maps; keeps the gradient)."""
-    return f if f.data.dtype == torch.float32 else FeatureMap(f.data.float(), f.stride)
-
-
 class WindowModel(nn.Module):
     """GIM + GMM + differentiable BA for a window (see the module docstring).
 
@@ -149,22 +144,15 @@ class WindowModel(nn.Module):
 
     def _match(self, images: Tensor, targets=None):
         """GIM's matcher on the pairs (frame 0, frame τ). With :attr:`amp` its layers run in
-        bfloat16 and the coordinate stages (as in ``SemiDenseMatcher.forward``) in float32
-        on float32 copies of the maps."""
+        bfloat16 (the matcher keeps its coordinate stages in float32)."""
         m = self.gim.matcher
         W = images.shape[0]
-        img0, img1 = images[:1].expand(W - 1, -1, -1, -1), images[1:]
         with self._autocast(images.device):
             feats = m.extract(images)
             f0 = _expand_feats(_slice_feats(feats, slice(0, 1)), W - 1)
             ft = _slice_feats(feats, slice(1, W))
-            if not self.amp:
-                return m(img0, img1, feats0=f0, feats1=ft, targets=targets)
-            c0, c1, conf, log_conf = m.coarse(f0, ft)
-            fine0 = m.pyramid(c0, f0.x2, f0.x1)
-            fine1 = m.pyramid(c1, ft.x2, ft.x1)
-        return m.select(conf.float(), log_conf.float(), _float_map(fine0), _float_map(fine1),
-                        f0.coarse_hw, ft.coarse_hw, W - 1, targets)
+            return m(images[:1].expand(W - 1, -1, -1, -1), images[1:], feats0=f0, feats1=ft,
+                     targets=targets)
 
     # --- the pieces ------------------------------------------------------------------------
     def _host_points(self, allm, depth: Tensor):
@@ -268,7 +256,7 @@ class WindowModel(nn.Module):
             p_init[..., 1] = p_init[..., 1].clamp(0, h - 1)
         p_init32 = p_init.float()
         with self._autocast(dev):
-            ctx = _float_map(self.gim.context(images))     # float32 maps: exact sampling
+            ctx = self.gim.context(images).float()     # float32 maps: exact sampling
             pair = PairFeatures(mout.fine0, mout.fine1, FeatureMap(ctx.data[1:], ctx.stride))
             _, _, F_t = self.gim.tokens_at(pair, p_init32, edge)               # (W-1, N, D)
             gcfg = self.gmm.cfg
