@@ -2,7 +2,9 @@
 //! frame), a DPVO-sized window (22) and a global problem (200 poses, 20,000 world points).
 //! `*_world_*` are the 3-D-point twins of the windows (host observation as one more edge),
 //! the problems `benches/compare_ba.py` gives Ceres. Each `*_10_iterations` runs exactly 10
-//! LM iterations (function tolerance 0), so ms / iteration = time / 10.
+//! full LM iterations (function tolerance 0, no chord steps), so ms / iteration = time / 10;
+//! `*_solve` is a whole solve with the default options (stopping at 1e-10 relative decrease,
+//! chord steps on), the figure `compare_ba.py` times.
 //! Run with RAYON_NUM_THREADS=1 for the one-core figures quoted in the README.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -10,7 +12,7 @@ use mambavo_core::ba::{self, synthetic, Options};
 use std::hint::black_box;
 
 fn bench_ba(c: &mut Criterion) {
-    let ten = Options { max_iterations: 10, function_tolerance: 0.0, ..Default::default() };
+    let ten = Options { max_iterations: 10, function_tolerance: 0.0, chord_threshold: 0.0, ..Default::default() };
     for n in [10, 22] {
         let (_, start) = synthetic::window(n, 96, 2, 1.0, 0.0, 1);
         let world = synthetic::to_world(&start);
@@ -19,6 +21,12 @@ fn bench_ba(c: &mut Criterion) {
         });
         c.bench_function(&format!("window{n}_world_10_iterations"), |b| {
             b.iter(|| ba::solve(black_box(&world), &ten).unwrap())
+        });
+        c.bench_function(&format!("window{n}_solve"), |b| {
+            b.iter(|| ba::solve(black_box(&start), &Options { max_iterations: 200, ..Default::default() }).unwrap())
+        });
+        c.bench_function(&format!("window{n}_world_solve"), |b| {
+            b.iter(|| ba::solve(black_box(&world), &Options { max_iterations: 200, ..Default::default() }).unwrap())
         });
         // Ten fused linearisation passes (residuals, Jacobians, point and pair sums) and the set-up.
         c.bench_function(&format!("window{n}_linearize"), |b| {

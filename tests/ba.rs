@@ -99,8 +99,13 @@ fn sparse_and_dense_solvers_agree_on_world_points() {
 #[test]
 fn results_do_not_depend_on_the_thread_count() {
     let scene = window(10, 40, 2, 1.0, 0.1, 5);
+    // 22 frames × 96 points: ~40k edges, so the per-point passes (chord steps included) run
+    // in parallel chunks.
+    let big = window(22, 96, 2, 1.0, 0.0, 9);
     let (_, global_start) = global(80, 2000, 8);
-    for (problem, solver) in [(&scene.start, LinearSolver::Dense), (&global_start, LinearSolver::Sparse)] {
+    for (problem, solver) in
+        [(&scene.start, LinearSolver::Dense), (&big.start, LinearSolver::Dense), (&global_start, LinearSolver::Sparse)]
+    {
         let opts = Options { linear_solver: solver, ..Default::default() };
         let run = |threads| {
             rayon::ThreadPoolBuilder::new()
@@ -111,6 +116,7 @@ fn results_do_not_depend_on_the_thread_count() {
         };
         let (a, b) = (run(1), run(3));
         assert_eq!(a.iterations, b.iterations);
+        assert_eq!(a.chord_steps, b.chord_steps);
         let (rot, trans) = pose_errors(&a.poses, &b.poses);
         assert!(rot <= 1e-12 && trans <= 1e-12);
         assert!((a.final_cost - b.final_cost).abs() <= 1e-12 * a.final_cost);
@@ -180,6 +186,7 @@ fn parallel_and_serial_passes_agree_bitwise() {
         };
         let (a, b) = (run(1), run(3));
         assert_eq!(a.iterations, b.iterations);
+        assert_eq!(a.chord_steps, b.chord_steps);
         assert_eq!(a.final_cost.to_bits(), b.final_cost.to_bits());
         for (p, q) in a.poses.iter().zip(&b.poses) {
             assert_eq!(p.t, q.t);
@@ -293,4 +300,44 @@ fn invalid_depth_priors_are_rejected() {
     let mut world = synthetic::to_world(&start);
     world.depth_prior = vec![ok; world.points.len()];
     assert!(ba::solve(&world, &opts).is_err());
+}
+
+#[test]
+fn chord_steps_reach_the_same_optimum_as_full_steps() {
+    // Near convergence the chord steps (frozen reduced system, fresh gradient) must land
+    // where full Gauss–Newton steps do, in about as many iterations.
+    for seed in 1..4 {
+        let scene = window(10, 96, 2, 1.0, 0.0, seed);
+        for problem in [scene.start.clone(), synthetic::to_world(&scene.start)] {
+            let opts = Options { max_iterations: 100, ..Default::default() };
+            let chord = ba::solve(&problem, &opts).unwrap();
+            let full = ba::solve(&problem, &Options { chord_threshold: 0.0, ..opts }).unwrap();
+            assert_eq!(full.chord_steps, 0);
+            assert!(chord.chord_steps >= 1, "seed {seed}: no chord step ({} iterations)", chord.iterations);
+            assert_eq!((chord.status, full.status), (Status::Converged, Status::Converged));
+            let rel = (chord.final_cost - full.final_cost).abs() / full.final_cost;
+            assert!(rel <= 1e-10, "seed {seed}: cost {} vs {}", chord.final_cost, full.final_cost);
+            let (rot, trans) = pose_errors(&chord.poses, &full.poses);
+            assert!(rot <= 1e-6 && trans <= 1e-6, "seed {seed}: rot {rot} trans {trans}");
+            let bound = full.iterations + full.iterations / 5 + 2;
+            assert!(chord.iterations <= bound, "seed {seed}: {} vs {} iterations", chord.iterations, full.iterations);
+        }
+    }
+}
+
+#[test]
+fn rejected_chord_steps_fall_back_to_full_steps() {
+    // World points, seed 3: a point crosses the minimum depth of a camera on the way, some
+    // steps blow the cost up and λ climbs to 1e10; chord steps are rejected there (measured:
+    // 3 chord steps, one rejected) and full steps must take over and reach the same optimum.
+    let scene = window(10, 96, 2, 1.0, 0.0, 3);
+    let problem = synthetic::to_world(&scene.start);
+    let opts = Options { max_iterations: 100, ..Default::default() };
+    let chord = ba::solve(&problem, &opts).unwrap();
+    let full = ba::solve(&problem, &Options { chord_threshold: 0.0, ..opts }).unwrap();
+    assert!(chord.chord_steps >= 2, "{} chord steps", chord.chord_steps);
+    assert_eq!((chord.status, full.status), (Status::Converged, Status::Converged));
+    let rel = (chord.final_cost - full.final_cost).abs() / full.final_cost;
+    assert!(rel <= 1e-8, "cost {} vs {}", chord.final_cost, full.final_cost);
+    assert_eq!(chord.active, full.active);
 }

@@ -97,6 +97,8 @@ def test_returned_jacobians_match_finite_differences():
         (dict(intrinsics=0.0), "fx", ValueError),
         (dict(host_pixels="short"), "host_pixels must have", ValueError),
         (dict(linear_solver="qr"), "linear_solver", ValueError),
+        (dict(chord_threshold=-0.1), "chord_threshold must be finite and >= 0", ValueError),
+        (dict(chord_threshold=float("nan")), "chord_threshold must be finite", ValueError),
     ],
 )
 def test_bad_input(change, fragment, exc):
@@ -129,6 +131,30 @@ def test_bad_input(change, fragment, exc):
         kw[key] = value
     with pytest.raises(exc, match=fragment):
         bundle_adjust(**kw)
+
+
+@pytest.mark.parametrize("world", [False, True])
+def test_chord_steps_give_the_full_step_optimum(world):
+    # The VO window of the benchmarks (10 keyframes x 96 points, 1 px noise), both point
+    # models: chord steps near convergence end where full steps do, in as many iterations.
+    _, start = window_problem(10, 96, noise_px=1.0)
+    kw = start.kwargs()
+    if world:  # the same points as 3-D world points (the host observation is dropped)
+        fx, fy, cx, cy = start.intrinsics[0]
+        uv = start.host_pixels
+        bearing = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], 1)
+        X = _core.se3_act(_core.se3_inverse(start.poses_cw[start.point_hosts]),
+                          bearing / start.inverse_depth[:, None])
+        kw = {k: v for k, v in kw.items() if k not in ("inverse_depth", "point_hosts", "host_pixels")}
+        kw["points"] = X
+    full = bundle_adjust(**kw, max_iterations=100, chord_threshold=0.0)
+    chord = bundle_adjust(**kw, max_iterations=100)
+    assert full.chord_steps == 0 and chord.chord_steps >= 1
+    assert chord.status == full.status == "converged"
+    assert abs(chord.final_cost - full.final_cost) <= 1e-10 * full.final_cost
+    rot, trans = pose_error(chord.poses_cw, full.poses_cw)
+    assert rot < 1e-7 and trans < 1e-7
+    assert chord.iterations <= full.iterations + 1
 
 
 def test_both_point_models_is_an_error():

@@ -87,10 +87,11 @@ def bundle_adjust(
     max_residual: float = ...,
     linear_solver: str = "auto",
     return_jacobians: bool = False,
+    chord_threshold: float = 0.1,
 ) -> dict:
     """Levenberg–Marquardt BA; see `mambavo.solvers.bundle_adjust` for the documented API.
     Returns poses_cw, inverse_depth or points, residuals, active, robust_weight,
-    initial_cost, final_cost, iterations, status and, on request, d_host, d_target, d_point."""
+    initial_cost, final_cost, iterations, chord_steps, status and, on request, d_host, d_target, d_point."""
 
 # Geometric solvers (rust/pnp/, rust/twoview.rs). Private: the documented API is
 # mambavo.solvers (pnp_ransac, relative_pose, triangulate), which converts the inputs and

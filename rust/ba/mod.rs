@@ -24,6 +24,9 @@ use workspace::Workspace;
 const ABSOLUTE_DAMPING: f64 = 1e-9;
 const MAX_LAMBDA: f64 = 1e12;
 const MIN_LAMBDA: f64 = 1e-12;
+/// Chord steps start after a full step, and continue after a chord step, that shrank the
+/// cost decrease by at least this factor against the accepted step before it.
+const CHORD_MIN_GAIN: f64 = 0.05;
 
 /// How λ (relative to the Hessian diagonal) changes after each step.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -97,6 +100,15 @@ pub(crate) fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
         .collect()
 }
 
+/// Chord steps (`Options::chord_threshold`): off (full steps), about to freeze the next
+/// reduced system, or reusing the frozen one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Chord {
+    Off,
+    Build,
+    Reuse,
+}
+
 enum Reduced<'a, const D: usize> {
     Dense(&'a mut DenseStep<D>),
     Sparse(Box<(SparseStep<D>, SparseSystem)>),
@@ -166,13 +178,24 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
     let mut cand = reduced.as_ref().map(|_| (poses.clone(), x.clone()));
     let mut dpose = vec![0.0; 6 * st.n_free];
     let mut dpoint = vec![SVector::<f64, D>::zeros(); x.len()];
+    let chord_allowed =
+        opts.chord_threshold > 0.0 && damping == Damping::Marquardt && matches!(reduced, Some(Reduced::Dense(_)));
+    let mut chord = Chord::Off;
+    // Whether lin's C, E and B belong to the current state (chord steps only refresh the
+    // gradients).
+    let mut lin_is_full = true;
+    let mut last_decrease: Option<f64> = None;
+    let mut chord_steps = 0;
 
     while let (Some(red), Some((cand_poses, cand_x))) = (reduced.as_mut(), cand.as_mut()) {
         if iterations >= opts.max_iterations {
             break;
         }
         iterations += 1;
+        let reused = chord == Chord::Reuse;
+        chord_steps += usize::from(reused);
         let solved = match red {
+            Reduced::Dense(d) if reused => d.resolve(&st, lin, &mut dpose),
             Reduced::Dense(d) => d.solve(&st, lin, lambda.lambda, ABSOLUTE_DAMPING, &mut dpose),
             Reduced::Sparse(b) => {
                 let (step, sys) = &mut **b;
@@ -181,11 +204,22 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             }
         };
         if solved.is_none() {
+            chord = Chord::Off;
+            if reused {
+                if !lin_is_full {
+                    lin.compute(&ctx, &poses, &x);
+                    lin_is_full = true;
+                }
+                continue;
+            }
             if !lambda.reject() {
                 status = Status::NoProgress;
                 break;
             }
             continue;
+        }
+        if chord == Chord::Build {
+            chord = Chord::Reuse;
         }
         match red {
             Reduced::Dense(d) => d.back_substitute(&st, lin, &dpose, &mut dpoint),
@@ -200,9 +234,16 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         for ((c, p), d) in cand_x.iter_mut().zip(&x).zip(&dpoint) {
             *c = p + d;
         }
-        cand_lin.compute(&ctx, cand_poses, cand_x);
+        if chord == Chord::Off {
+            cand_lin.compute(&ctx, cand_poses, cand_x);
+        } else {
+            cand_lin.compute_gradient(&ctx, cand_poses, cand_x);
+        }
         let new_cost = cand_lin.cost;
-        if new_cost.is_finite() && new_cost <= cost {
+        // A chord step that lowers the cost by masking edges is not trusted (its frozen
+        // system did not see them go): it ends the chord steps like a rejected one.
+        let masks_more = reused && cand_lin.n_active < lin.n_active;
+        if new_cost.is_finite() && new_cost <= cost && !masks_more {
             let decrease = cost - new_cost;
             let gain_ratio = if damping == Damping::Nielsen {
                 let (gd, dd) = model_terms(lin, &st, lambda.lambda, ABSOLUTE_DAMPING, &dpose, &dpoint);
@@ -213,17 +254,50 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             };
             std::mem::swap(&mut poses, cand_poses);
             std::mem::swap(&mut x, cand_x);
-            std::mem::swap(lin, cand_lin);
-            lambda.accept(gain_ratio);
+            if chord == Chord::Off {
+                std::mem::swap(lin, cand_lin);
+            } else {
+                lin.swap_gradient(cand_lin);
+                lin_is_full = false;
+            }
+            if !reused {
+                // (A chord step keeps the frozen system's λ: full steps resume from it.)
+                lambda.accept(gain_ratio);
+            }
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
+            // Chord steps pay only where the iteration converges fast (the Hessian then
+            // hardly changes): each decrease a CHORD_MIN_GAIN fraction of the one before.
+            let fast = last_decrease.is_some_and(|last| decrease <= CHORD_MIN_GAIN * last);
+            if chord == Chord::Off {
+                if chord_allowed && fast && decrease < opts.chord_threshold * cost {
+                    chord = Chord::Build;
+                }
+            } else if reused && !fast && !converged {
+                // The frozen system is stale: back to full steps.
+                chord = Chord::Off;
+                lin.compute(&ctx, &poses, &x);
+                lin_is_full = true;
+            }
+            last_decrease = Some(decrease);
             cost = new_cost;
             if converged {
                 status = Status::Converged;
                 break;
             }
-        } else if !lambda.reject() {
-            status = Status::NoProgress;
-            break;
+        } else if reused {
+            // The frozen system no longer gives a decrease: full steps again, from a full
+            // linearisation at the current state (λ unchanged: the next full step decides).
+            chord = Chord::Off;
+            if !lin_is_full {
+                lin.compute(&ctx, &poses, &x);
+                lin_is_full = true;
+            }
+        } else {
+            chord = Chord::Off;
+            if !lambda.reject() {
+                status = Status::NoProgress;
+                break;
+            }
         }
     }
 
@@ -259,6 +333,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         initial_cost,
         final_cost: cost,
         iterations,
+        chord_steps,
         status,
         jacobians,
     })

@@ -88,6 +88,11 @@ pub struct Options {
     pub linear_solver: LinearSolver,
     /// Also return the per-edge Jacobians at the final state.
     pub return_jacobians: bool,
+    /// Chord steps (dense reduced system, Marquardt damping): once an accepted step lowers
+    /// the cost by less than this (relative), the following steps keep that reduced
+    /// system's factorisation and only re-evaluate the cost and the gradient; a rejected
+    /// chord step goes back to full steps. 0 turns them off.
+    pub chord_threshold: f64,
 }
 
 impl Default for Options {
@@ -101,6 +106,7 @@ impl Default for Options {
             max_residual: f64::INFINITY,
             linear_solver: LinearSolver::Auto,
             return_jacobians: false,
+            chord_threshold: 0.1,
         }
     }
 }
@@ -153,6 +159,8 @@ pub struct Solution {
     pub initial_cost: f64,
     pub final_cost: f64,
     pub iterations: usize,
+    /// How many of the iterations were chord steps (`Options::chord_threshold`).
+    pub chord_steps: usize,
     pub status: Status,
     pub jacobians: Option<EdgeJacobians>,
 }

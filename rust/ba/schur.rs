@@ -376,6 +376,30 @@ impl<const D: usize> Linearization<D> {
 
     /// Linearises every edge at (`poses`, `x`) and accumulates the normal equations.
     pub fn compute(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
+        self.compute_with::<true>(ctx, poses, x);
+    }
+
+    /// Only the cost, the gradients (g_k, g_p) and the per-edge residual, mask and robust
+    /// weight at (`poses`, `x`): C, E and B keep what they held (the chord steps' frozen
+    /// Hessian, see `ba::run`).
+    pub fn compute_gradient(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
+        self.compute_with::<false>(ctx, poses, x);
+    }
+
+    /// Takes `other`'s cost, gradients and per-edge state (`compute_gradient`'s outputs),
+    /// leaving C, E and B as they are.
+    pub fn swap_gradient(&mut self, other: &mut Self) {
+        std::mem::swap(&mut self.g, &mut other.g);
+        std::mem::swap(&mut self.gp, &mut other.gp);
+        std::mem::swap(&mut self.residual, &mut other.residual);
+        std::mem::swap(&mut self.robust, &mut other.robust);
+        std::mem::swap(&mut self.active, &mut other.active);
+        std::mem::swap(&mut self.rel, &mut other.rel);
+        std::mem::swap(&mut self.cost, &mut other.cost);
+        std::mem::swap(&mut self.n_active, &mut other.n_active);
+    }
+
+    fn compute_with<const FULL: bool>(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
         let st = ctx.st;
         for (r, &(h, t)) in self.rel.iter_mut().zip(&st.pairs) {
             if D == 1 {
@@ -402,17 +426,20 @@ impl<const D: usize> Linearization<D> {
             .map(|(((((((r, c), g), e), res), rob), act), part)| (r, c, g, e, res, rob, act, part))
             .collect();
         for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
-            linearize_chunk::<D>(ctx, x, rel, range, c, g, e, res, rob, act, part);
+            linearize_chunk::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part);
         });
         self.cost = self.partial.iter().map(|p| p.1).sum();
         self.n_active = self.partial.iter().map(|p| p.2).sum();
-        self.assemble_poses(st);
+        self.assemble_poses::<FULL>(st);
     }
 
     /// B and g_p from the pair sums: with `J_h = −J_t Ad(T_th)` the pair (h, t) contributes
-    /// `B_tt += A`, `B_hh += Adᵀ A Ad`, `B_th −= A Ad`, `g_t += b`, `g_h −= Adᵀ b`.
-    fn assemble_poses(&mut self, st: &Structure) {
-        self.b.fill(Block::zeros());
+    /// `B_tt += A`, `B_hh += Adᵀ A Ad`, `B_th −= A Ad`, `g_t += b`, `g_h −= Adᵀ b`
+    /// (only g_p when not `FULL`).
+    fn assemble_poses<const FULL: bool>(&mut self, st: &Structure) {
+        if FULL {
+            self.b.fill(Block::zeros());
+        }
         self.gp.fill(0.0);
         let gp = &mut self.gp;
         let mut add_g = |slot: usize, v: &Vector6<f64>| {
@@ -424,8 +451,10 @@ impl<const D: usize> Linearization<D> {
             let mut packed = [0.0; 21];
             let mut g = Vector6::zeros();
             for part in &self.partial {
-                for (o, v) in packed.iter_mut().zip(&part.0[p].0) {
-                    *o += v;
+                if FULL {
+                    for (o, v) in packed.iter_mut().zip(&part.0[p].0) {
+                        *o += v;
+                    }
                 }
                 g += part.0[p].1;
             }
@@ -433,7 +462,9 @@ impl<const D: usize> Linearization<D> {
             if h == t {
                 // World points (one pose per edge); inverse-depth self edges are never active.
                 if let Some(s) = st.slot(t) {
-                    self.b[st.column_rows.offsets[s]] += a;
+                    if FULL {
+                        self.b[st.column_rows.offsets[s]] += a;
+                    }
                     add_g(s, &g);
                 }
                 continue;
@@ -441,13 +472,20 @@ impl<const D: usize> Linearization<D> {
             let ad = &self.rel[p].adjoint;
             let (sh, stt) = (st.slot(h), st.slot(t));
             if let Some(s) = stt {
-                self.b[st.column_rows.offsets[s]] += a;
+                if FULL {
+                    self.b[st.column_rows.offsets[s]] += a;
+                }
                 add_g(s, &g);
             }
             if let Some(s) = sh {
-                let atad = ad.transpose() * a;
-                self.b[st.column_rows.offsets[s]] += atad * ad;
+                if FULL {
+                    let atad = ad.transpose() * a;
+                    self.b[st.column_rows.offsets[s]] += atad * ad;
+                }
                 add_g(s, &-(ad.transpose() * g));
+            }
+            if !FULL {
+                continue;
             }
             if let (Some(sh), Some(stt)) = (sh, stt) {
                 let cross = -(a * ad); // rows of t, columns of h
@@ -461,9 +499,10 @@ impl<const D: usize> Linearization<D> {
     }
 }
 
-/// The fused per-point pass over one chunk of points.
+/// The fused per-point pass over one chunk of points (`FULL`: also C, E and the pairs' A;
+/// otherwise only the cost and the gradients).
 #[allow(clippy::too_many_arguments)]
-fn linearize_chunk<const D: usize>(
+fn linearize_chunk<const D: usize, const FULL: bool>(
     ctx: &Context,
     x: &[SVector<f64, D>],
     rel: &[RelativePose],
@@ -485,7 +524,9 @@ fn linearize_chunk<const D: usize>(
     let pe0 = st.point_edges.offsets[range.start];
     for k in range.clone() {
         let e = &mut e_out[st.point_slots.offsets[k] - slot0..st.point_slots.offsets[k + 1] - slot0];
-        e.fill(SMatrix::zeros());
+        if FULL {
+            e.fill(SMatrix::zeros());
+        }
         let mut c = SMatrix::<f64, D, D>::zeros();
         let mut g = SVector::<f64, D>::zeros();
         let xk = x[k];
@@ -530,6 +571,10 @@ fn linearize_chunk<const D: usize>(
             let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
 
             let jt = pose_jacobian(kt, &pc, scale);
+            let (a, gg) = &mut pairs[er.pair as usize];
+            let j0 = jt.row(0).transpose();
+            let j1 = jt.row(1).transpose();
+            *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
             let dpi = Matrix2x3::new(kt.fx * iz, 0.0, -kt.fx * xn * iz, 0.0, kt.fy * iz, -kt.fy * yn * iz);
             let jp: SMatrix<f64, 2, D> = if D == 1 {
                 let d = dpi * rp.translation;
@@ -543,8 +588,11 @@ fn linearize_chunk<const D: usize>(
                 wjp[(0, cc)] *= w0;
                 wjp[(1, cc)] *= w1;
             }
-            c += jp.transpose() * wjp;
             g += wjp.transpose() * residual;
+            if !FULL {
+                continue;
+            }
+            c += jp.transpose() * wjp;
             let u = jt.transpose() * wjp; // J_tᵀ W J_p, 6×D
             if er.target_slot != NONE {
                 e[er.target_slot as usize] += u;
@@ -552,7 +600,6 @@ fn linearize_chunk<const D: usize>(
             if er.host_slot != NONE {
                 e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
             }
-            let (a, gg) = &mut pairs[er.pair as usize];
             // The lower triangle only (A is symmetric), column by column.
             let mut idx = 0;
             for cc in 0..6 {
@@ -562,20 +609,21 @@ fn linearize_chunk<const D: usize>(
                     idx += 1;
                 }
             }
-            let j0 = jt.row(0).transpose();
-            let j1 = jt.row(1).transpose();
-            *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
         }
         if D == 1 {
             if let Some(prior) = problem.depth_prior.get(k).filter(|d| d.weight > 0.0) {
                 // ½ w (ρ − ρ₀)²: one more row of J with Jacobian 1 on the point.
                 let r = xk[0] - prior.inverse_depth;
-                c[(0, 0)] += prior.weight;
+                if FULL {
+                    c[(0, 0)] += prior.weight;
+                }
                 g[0] += prior.weight * r;
                 *cost += 0.5 * prior.weight * r * r;
             }
         }
-        c_out[k - range.start] = c;
+        if FULL {
+            c_out[k - range.start] = c;
+        }
         g_out[k - range.start] = g;
     }
 }
@@ -627,6 +675,8 @@ pub struct DenseStep<const D: usize> {
     linv: Vec<SMatrix<f64, D, D>>,
     v: Vec<f64>,
     stack: MemBuffer,
+    /// Whether `s` holds the Cholesky factor of the last `solve` (for `resolve`).
+    factored: bool,
 }
 
 impl<const D: usize> DenseStep<D> {
@@ -639,6 +689,7 @@ impl<const D: usize> DenseStep<D> {
             linv: Vec::new(),
             v: Vec::new(),
             stack: MemBuffer::new(StackReq::EMPTY),
+            factored: false,
         };
         step.reset(st);
         step
@@ -661,6 +712,7 @@ impl<const D: usize> DenseStep<D> {
         self.linv.clear();
         self.linv.resize(m, SMatrix::zeros());
         self.stack = MemBuffer::new(req);
+        self.factored = false;
     }
 
     /// Bytes held by the buffers.
@@ -744,13 +796,56 @@ impl<const D: usize> DenseStep<D> {
             -1.0,
             Par::Seq,
         );
+        self.factored = false;
         llt::factor::cholesky_in_place(s.as_mut(), Default::default(), Par::Seq, MemStack::new(&mut self.stack), Default::default())
             .ok()?;
+        self.factored = true;
+        self.solve_factored(dpose)
+    }
+
+    /// A chord step: the system of the last successful `solve` (its S factor, L_k⁻¹ and,
+    /// through `lin.e`, its E) with the gradients of `lin` (`h = L⁻¹ g`, `v = g_p − Ẽ h`).
+    /// `None` when there is no factor or the step is not finite.
+    pub fn resolve(&mut self, st: &Structure, lin: &Linearization<D>, dpose: &mut [f64]) -> Option<()> {
+        let n = self.n;
+        if n == 0 {
+            return Some(());
+        }
+        if !self.factored {
+            return None;
+        }
+        let ends = || st.chunks.iter().map(|r| r.end);
+        let items: Vec<_> = st.chunks.iter().cloned().zip(split_at_ends(&mut self.h, ends().map(|k| D * k))).collect();
+        let linv = &self.linv;
+        for_each(items, st.parallel, |(range, h)| {
+            for k in range.clone() {
+                let lk = k - range.start;
+                let hk = linv[k] * lin.g[k];
+                h[D * lk..D * lk + D].copy_from_slice(hk.as_slice());
+            }
+        });
+        let m = lin.c.len();
+        self.v.copy_from_slice(&lin.gp);
+        matmul(
+            MatMut::from_column_major_slice_mut(&mut self.v, n, 1),
+            Accum::Add,
+            MatRef::from_column_major_slice(&self.et, n, D * m),
+            MatRef::from_column_major_slice(&self.h, D * m, 1),
+            -1.0,
+            Par::Seq,
+        );
+        self.solve_factored(dpose)
+    }
+
+    /// `δp = −S⁻¹ v` with the factor in `s`.
+    fn solve_factored(&mut self, dpose: &mut [f64]) -> Option<()> {
+        let n = self.n;
+        let s = MatRef::from_column_major_slice(&self.s, n, n);
         for (x, v) in dpose.iter_mut().zip(&self.v) {
             *x = -v;
         }
         llt::solve::solve_in_place_with_conj(
-            s.as_ref(),
+            s,
             Conj::No,
             MatMut::from_column_major_slice_mut(dpose, n, 1),
             Par::Seq,

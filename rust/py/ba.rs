@@ -26,7 +26,8 @@ fn rows_of(obj: &Bound<'_, PyAny>, name: &str, len: usize, expected: usize) -> P
     poses_cw, intrinsics, n_fixed, edge_points, edge_frames, targets, weights, huber=None, *,
     inverse_depth=None, point_hosts=None, host_pixels=None, points=None,
     depth_prior=None, depth_prior_weight=None, max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
-    min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false
+    min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false,
+    chord_threshold=0.1
 ))]
 #[allow(clippy::too_many_arguments)]
 fn bundle_adjust<'py>(
@@ -53,6 +54,7 @@ fn bundle_adjust<'py>(
     max_residual: f64,
     linear_solver: &str,
     return_jacobians: bool,
+    chord_threshold: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
     let poses = float_rows(poses_cw, "poses_cw", &[7], false)?;
     check_unit_quaternions(&poses, "poses_cw", 3)?;
@@ -80,7 +82,7 @@ fn bundle_adjust<'py>(
         }
     };
     let frames = index_array(edge_frames, "edge_frames", Some(n_edges), n)?;
-    for (name, v) in [("initial_lambda", initial_lambda), ("min_depth", min_depth)] {
+    for (name, v) in [("initial_lambda", initial_lambda), ("min_depth", min_depth), ("chord_threshold", chord_threshold)] {
         if !(v >= 0.0 && v.is_finite()) {
             return Err(PyValueError::new_err(format!("{name} must be finite and >= 0, got {v}")));
         }
@@ -165,6 +167,7 @@ fn bundle_adjust<'py>(
         max_residual,
         linear_solver: solver,
         return_jacobians,
+        chord_threshold,
     };
     let sol = py.detach(|| ba::solve(&problem, &opts)).map_err(to_py_err)?;
 
@@ -190,6 +193,7 @@ fn bundle_adjust<'py>(
     out.set_item("initial_cost", sol.initial_cost)?;
     out.set_item("final_cost", sol.final_cost)?;
     out.set_item("iterations", sol.iterations)?;
+    out.set_item("chord_steps", sol.chord_steps)?;
     out.set_item("status", sol.status.as_str())?;
     if let Some(j) = &sol.jacobians {
         let mut packed = Vec::with_capacity(n_edges * (24 + 2 * point_dim));

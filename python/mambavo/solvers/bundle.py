@@ -43,6 +43,8 @@ class BundleAdjustmentResult:
     iterations: int
     status: str
     jacobians: Optional[EdgeJacobians] = None
+    #: How many iterations were chord steps (see ``chord_threshold``).
+    chord_steps: int = 0
 
 
 def bundle_adjust(
@@ -69,6 +71,7 @@ def bundle_adjust(
     max_residual: float = float("inf"),
     linear_solver: str = "auto",
     return_jacobians: bool = False,
+    chord_threshold: float = 0.1,
 ) -> BundleAdjustmentResult:
     """Levenberg–Marquardt bundle adjustment with the points eliminated by Schur complement.
 
@@ -94,6 +97,11 @@ def bundle_adjust(
         max_residual: edges with a residual norm above this (px) are masked.
         linear_solver: "auto" (dense up to 64 free poses, sparse above), "dense" or "sparse".
         return_jacobians: also return the per-edge Jacobians at the final state.
+        chord_threshold: dense reduced systems only: once an accepted step lowers the cost
+            by less than this (relative), the following steps keep that step's factorised
+            reduced system and only re-evaluate cost and gradient (chord steps, about a
+            quarter of a full step's work); a rejected chord step returns to full steps.
+            0 turns them off.
 
     Returns:
         A `BundleAdjustmentResult`. ``status`` is "converged", "max_iterations",
@@ -129,6 +137,7 @@ def bundle_adjust(
         max_residual=float(max_residual),
         linear_solver=linear_solver,
         return_jacobians=bool(return_jacobians),
+        chord_threshold=float(chord_threshold),
     )
     if points is not None:
         kwargs["points"] = as_float64(points, "points")
@@ -174,4 +183,5 @@ def bundle_adjust(
         iterations=out["iterations"],
         status=out["status"],
         jacobians=jac,
+        chord_steps=out["chord_steps"],
     )
