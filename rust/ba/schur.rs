@@ -24,7 +24,7 @@ use faer::linalg::cholesky::llt;
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Conj, MatMut, MatRef, Par};
-use nalgebra::{Matrix2x3, SMatrix, SVector, Vector2, Vector3, Vector6};
+use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
 use std::ops::Range;
 
@@ -575,13 +575,15 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
             let j0 = jt.row(0).transpose();
             let j1 = jt.row(1).transpose();
             *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
-            let dpi = Matrix2x3::new(kt.fx * iz, 0.0, -kt.fx * xn * iz, 0.0, kt.fy * iz, -kt.fy * yn * iz);
+            // dπ/dP = [[fx/z, 0, −fx x/z], [0, fy/z, −fy y/z]]: its zeros are skipped (here,
+            // in A and in J_tᵀ W J_p), as `pose_jacobian`'s: J_t(0, 1) = J_t(1, 0) = 0.
+            let (d00, d02, d11, d12) = (kt.fx * iz, -kt.fx * xn * iz, kt.fy * iz, -kt.fy * yn * iz);
             let jp: SMatrix<f64, 2, D> = if D == 1 {
-                let d = dpi * rp.translation;
-                SMatrix::from_fn(|r, _| d[r])
+                let t = &rp.translation;
+                SMatrix::from_fn(|r, _| if r == 0 { d00 * t.x + d02 * t.z } else { d11 * t.y + d12 * t.z })
             } else {
-                let d = dpi * rp.rotation;
-                SMatrix::from_fn(|r, cc| d[(r, cc)])
+                let m = &rp.rotation;
+                SMatrix::from_fn(|r, cc| if r == 0 { d00 * m[(0, cc)] + d02 * m[(2, cc)] } else { d11 * m[(1, cc)] + d12 * m[(2, cc)] })
             };
             let mut wjp = jp;
             for cc in 0..D {
@@ -593,16 +595,30 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
                 continue;
             }
             c += jp.transpose() * wjp;
-            let u = jt.transpose() * wjp; // J_tᵀ W J_p, 6×D
+            let u = SMatrix::<f64, 6, D>::from_fn(|r, cc| match r {
+                0 => jt[(0, 0)] * wjp[(0, cc)],
+                1 => jt[(1, 1)] * wjp[(1, cc)],
+                _ => jt[(0, r)] * wjp[(0, cc)] + jt[(1, r)] * wjp[(1, cc)],
+            }); // J_tᵀ W J_p, 6×D
             if er.target_slot != NONE {
                 e[er.target_slot as usize] += u;
             }
             if er.host_slot != NONE {
                 e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
             }
-            // The lower triangle only (A is symmetric), column by column.
-            let mut idx = 0;
-            for cc in 0..6 {
+            // The lower triangle only (A is symmetric), column by column; columns 0 and 1
+            // have one term each and A(1, 0) = 0.
+            let (a0, a1) = (w0 * jt[(0, 0)], w1 * jt[(1, 1)]);
+            a[0] += a0 * jt[(0, 0)];
+            for r in 2..6 {
+                a[r] += a0 * jt[(0, r)];
+            }
+            a[6] += a1 * jt[(1, 1)];
+            for r in 2..6 {
+                a[5 + r] += a1 * jt[(1, r)];
+            }
+            let mut idx = 11;
+            for cc in 2..6 {
                 let (a0, a1) = (w0 * jt[(0, cc)], w1 * jt[(1, cc)]);
                 for r in cc..6 {
                     a[idx] += a0 * jt[(0, r)] + a1 * jt[(1, r)];
