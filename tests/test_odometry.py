@@ -223,8 +223,10 @@ def test_fast_motion_ate_within_1_percent(fast_seq):
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
                           "monocular tracker measured ATE 7.5 % of the path on this sequence "
                           "(84/90 frames placed), 7-26 % on seeds 0-6; a track sees only "
-                          "~2.3 px of translation parallax against ~0.5 px of KLT error "
-                          "(docs/odometry.md, known limitations); not <= 1 %",
+                          "~2.3 px of translation parallax against ~0.5 px of KLT error; "
+                          "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "
+                          "(benches/monocular_floor.py; docs/odometry.md, known "
+                          "limitations); not <= 1 %",
                    strict=False)
 def test_rotation_heavy_ate_within_1_percent(rotation_seq):
     res, rel = _accuracy(*rotation_seq)
