@@ -305,39 +305,47 @@ fn invalid_depth_priors_are_rejected() {
 #[test]
 fn chord_steps_reach_the_same_optimum_as_full_steps() {
     // Near convergence the chord steps (frozen reduced system, fresh gradient) must land
-    // where full Gauss–Newton steps do, in about as many iterations.
-    for seed in 1..4 {
-        let scene = window(10, 96, 2, 1.0, 0.0, seed);
+    // where full Gauss–Newton steps do, in about as many iterations; with 1 px noise, and
+    // with 10 % outliers under Huber.
+    let mut total_chord_steps = 0;
+    for (seed, outliers) in [(1, 0.0), (2, 0.0), (5, 0.1), (6, 0.1)] {
+        let mut scene = window(10, 96, 2, 1.0, outliers, seed);
+        if outliers > 0.0 {
+            for e in &mut scene.start.edges {
+                e.huber = 2.0;
+            }
+        }
         for problem in [scene.start.clone(), synthetic::to_world(&scene.start)] {
             let opts = Options { max_iterations: 100, ..Default::default() };
             let chord = ba::solve(&problem, &opts).unwrap();
             let full = ba::solve(&problem, &Options { chord_threshold: 0.0, ..opts }).unwrap();
             assert_eq!(full.chord_steps, 0);
-            assert!(chord.chord_steps >= 1, "seed {seed}: no chord step ({} iterations)", chord.iterations);
+            total_chord_steps += chord.chord_steps;
             assert_eq!((chord.status, full.status), (Status::Converged, Status::Converged));
             let rel = (chord.final_cost - full.final_cost).abs() / full.final_cost;
             assert!(rel <= 1e-10, "seed {seed}: cost {} vs {}", chord.final_cost, full.final_cost);
             let (rot, trans) = pose_errors(&chord.poses, &full.poses);
             assert!(rot <= 1e-6 && trans <= 1e-6, "seed {seed}: rot {rot} trans {trans}");
-            let bound = full.iterations + full.iterations / 5 + 2;
+            assert_eq!(chord.active, full.active);
+            let bound = full.iterations + full.iterations / 5 + 1;
             assert!(chord.iterations <= bound, "seed {seed}: {} vs {} iterations", chord.iterations, full.iterations);
         }
     }
+    assert!(total_chord_steps >= 8, "{total_chord_steps} chord steps in 8 solves");
 }
 
 #[test]
-fn rejected_chord_steps_fall_back_to_full_steps() {
-    // World points, seed 3: a point crosses the minimum depth of a camera on the way, some
-    // steps blow the cost up and λ climbs to 1e10; chord steps are rejected there (measured:
-    // 3 chord steps, one rejected) and full steps must take over and reach the same optimum.
+fn chord_steps_stay_off_under_heavy_damping() {
+    // World points, seed 3: a point crosses the minimum depth of a camera on the way, steps
+    // keep blowing the cost up and λ climbs to 1e10. Small predicted decreases there mean
+    // short steps, not convergence: chord steps entered on them ended in `NoProgress`
+    // (measured), so they must stay off and the solve must be the full-step one exactly.
     let scene = window(10, 96, 2, 1.0, 0.0, 3);
     let problem = synthetic::to_world(&scene.start);
     let opts = Options { max_iterations: 100, ..Default::default() };
     let chord = ba::solve(&problem, &opts).unwrap();
     let full = ba::solve(&problem, &Options { chord_threshold: 0.0, ..opts }).unwrap();
-    assert!(chord.chord_steps >= 2, "{} chord steps", chord.chord_steps);
-    assert_eq!((chord.status, full.status), (Status::Converged, Status::Converged));
-    let rel = (chord.final_cost - full.final_cost).abs() / full.final_cost;
-    assert!(rel <= 1e-8, "cost {} vs {}", chord.final_cost, full.final_cost);
-    assert_eq!(chord.active, full.active);
+    assert_eq!(chord.chord_steps, 0);
+    assert_eq!((chord.status, chord.iterations), (full.status, full.iterations));
+    assert_eq!(chord.final_cost, full.final_cost);
 }

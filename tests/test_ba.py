@@ -153,7 +153,7 @@ def test_chord_steps_give_the_full_step_optimum(world):
     assert chord.status == full.status == "converged"
     assert abs(chord.final_cost - full.final_cost) <= 1e-10 * full.final_cost
     rot, trans = pose_error(chord.poses_cw, full.poses_cw)
-    assert rot < 1e-7 and trans < 1e-7
+    assert rot < 1e-6 and trans < 1e-6  # both stop within the 1e-10 cost tolerance
     assert chord.iterations <= full.iterations + 1
 
 

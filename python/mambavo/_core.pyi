@@ -87,7 +87,7 @@ def bundle_adjust(
     max_residual: float = ...,
     linear_solver: str = "auto",
     return_jacobians: bool = False,
-    chord_threshold: float = 0.1,
+    chord_threshold: float = 1e-2,
 ) -> dict:
     """Levenberg–Marquardt BA; see `mambavo.solvers.bundle_adjust` for the documented API.
     Returns poses_cw, inverse_depth or points, residuals, active, robust_weight,

@@ -24,9 +24,12 @@ use workspace::Workspace;
 const ABSOLUTE_DAMPING: f64 = 1e-9;
 const MAX_LAMBDA: f64 = 1e12;
 const MIN_LAMBDA: f64 = 1e-12;
-/// Chord steps start after a full step, and continue after a chord step, that shrank the
-/// cost decrease by at least this factor against the accepted step before it.
+/// Chord steps start at a step whose predicted decrease, and continue after a chord step
+/// whose actual decrease, is at most this fraction of the accepted step's before it.
 const CHORD_MIN_GAIN: f64 = 0.05;
+/// ... and only at light damping (Gauss–Newton-like steps): under heavy damping a small
+/// predicted decrease says "short step", not "converging".
+const CHORD_MAX_LAMBDA: f64 = 1e-2;
 
 /// How λ (relative to the Hessian diagonal) changes after each step.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -100,15 +103,6 @@ pub(crate) fn edge_poses(problem: &Problem) -> Vec<(usize, usize, usize)> {
         .collect()
 }
 
-/// Chord steps (`Options::chord_threshold`): off (full steps), about to freeze the next
-/// reduced system, or reusing the frozen one.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Chord {
-    Off,
-    Build,
-    Reuse,
-}
-
 enum Reduced<'a, const D: usize> {
     Dense(&'a mut DenseStep<D>),
     Sparse(Box<(SparseStep<D>, SparseSystem)>),
@@ -180,7 +174,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
     let mut dpoint = vec![SVector::<f64, D>::zeros(); x.len()];
     let chord_allowed =
         opts.chord_threshold > 0.0 && damping == Damping::Marquardt && matches!(reduced, Some(Reduced::Dense(_)));
-    let mut chord = Chord::Off;
+    let mut chording = false;
     // Whether lin's C, E and B belong to the current state (chord steps only refresh the
     // gradients).
     let mut lin_is_full = true;
@@ -192,7 +186,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             break;
         }
         iterations += 1;
-        let reused = chord == Chord::Reuse;
+        let reused = chording;
         chord_steps += usize::from(reused);
         let solved = match red {
             Reduced::Dense(d) if reused => d.resolve(&st, lin, &mut dpose),
@@ -204,7 +198,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             }
         };
         if solved.is_none() {
-            chord = Chord::Off;
+            chording = false;
             if reused {
                 if !lin_is_full {
                     lin.compute(&ctx, &poses, &x);
@@ -217,9 +211,6 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
                 break;
             }
             continue;
-        }
-        if chord == Chord::Build {
-            chord = Chord::Reuse;
         }
         match red {
             Reduced::Dense(d) => d.back_substitute(&st, lin, &dpose, &mut dpoint),
@@ -234,7 +225,20 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         for ((c, p), d) in cand_x.iter_mut().zip(&x).zip(&dpoint) {
             *c = p + d;
         }
-        if chord == Chord::Off {
+        if !chording && chord_allowed {
+            // Chord steps pay only where the iteration converges fast (the Hessian then
+            // hardly changes). When this step's predicted decrease is a CHORD_MIN_GAIN
+            // fraction of the last actual one, its reduced system is frozen: the candidate
+            // gets only a gradient pass and the next steps reuse the factorisation.
+            if let Some(last) = last_decrease {
+                let (gd, dd) = model_terms(lin, &st, lambda.lambda, ABSOLUTE_DAMPING, &dpose, &dpoint);
+                let predicted = 0.5 * (dd - gd);
+                chording = lambda.lambda <= CHORD_MAX_LAMBDA
+                    && predicted <= CHORD_MIN_GAIN * last
+                    && predicted < opts.chord_threshold * cost;
+            }
+        }
+        if !chording {
             cand_lin.compute(&ctx, cand_poses, cand_x);
         } else {
             cand_lin.compute_gradient(&ctx, cand_poses, cand_x);
@@ -254,7 +258,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             };
             std::mem::swap(&mut poses, cand_poses);
             std::mem::swap(&mut x, cand_x);
-            if chord == Chord::Off {
+            if !chording {
                 std::mem::swap(lin, cand_lin);
             } else {
                 lin.swap_gradient(cand_lin);
@@ -265,16 +269,10 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
                 lambda.accept(gain_ratio);
             }
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
-            // Chord steps pay only where the iteration converges fast (the Hessian then
-            // hardly changes): each decrease a CHORD_MIN_GAIN fraction of the one before.
             let fast = last_decrease.is_some_and(|last| decrease <= CHORD_MIN_GAIN * last);
-            if chord == Chord::Off {
-                if chord_allowed && fast && decrease < opts.chord_threshold * cost {
-                    chord = Chord::Build;
-                }
-            } else if reused && !fast && !converged {
+            if reused && !fast && !converged {
                 // The frozen system is stale: back to full steps.
-                chord = Chord::Off;
+                chording = false;
                 lin.compute(&ctx, &poses, &x);
                 lin_is_full = true;
             }
@@ -287,13 +285,13 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         } else if reused {
             // The frozen system no longer gives a decrease: full steps again, from a full
             // linearisation at the current state (λ unchanged: the next full step decides).
-            chord = Chord::Off;
+            chording = false;
             if !lin_is_full {
                 lin.compute(&ctx, &poses, &x);
                 lin_is_full = true;
             }
         } else {
-            chord = Chord::Off;
+            chording = false;
             if !lambda.reject() {
                 status = Status::NoProgress;
                 break;

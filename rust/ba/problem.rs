@@ -88,10 +88,12 @@ pub struct Options {
     pub linear_solver: LinearSolver,
     /// Also return the per-edge Jacobians at the final state.
     pub return_jacobians: bool,
-    /// Chord steps (dense reduced system, Marquardt damping): once an accepted step lowers
-    /// the cost by less than this (relative), the following steps keep that reduced
-    /// system's factorisation and only re-evaluate the cost and the gradient; a rejected
-    /// chord step goes back to full steps. 0 turns them off.
+    /// Chord steps (dense reduced system, Marquardt damping, λ ≤ 1e-2): when a step's
+    /// predicted decrease is below this fraction of the cost and below 0.05 × the last
+    /// actual decrease (fast convergence), its factorised reduced system is kept and the
+    /// following steps only re-evaluate the cost and the gradient; a chord step that
+    /// converges slower than that, is rejected or masks more edges goes back to full
+    /// steps. 0 turns them off.
     pub chord_threshold: f64,
 }
 
@@ -106,7 +108,7 @@ impl Default for Options {
             max_residual: f64::INFINITY,
             linear_solver: LinearSolver::Auto,
             return_jacobians: false,
-            chord_threshold: 0.1,
+            chord_threshold: 1e-2,
         }
     }
 }

@@ -27,7 +27,7 @@ fn rows_of(obj: &Bound<'_, PyAny>, name: &str, len: usize, expected: usize) -> P
     inverse_depth=None, point_hosts=None, host_pixels=None, points=None,
     depth_prior=None, depth_prior_weight=None, max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
     min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false,
-    chord_threshold=0.1
+    chord_threshold=1e-2
 ))]
 #[allow(clippy::too_many_arguments)]
 fn bundle_adjust<'py>(

@@ -71,7 +71,7 @@ def bundle_adjust(
     max_residual: float = float("inf"),
     linear_solver: str = "auto",
     return_jacobians: bool = False,
-    chord_threshold: float = 0.1,
+    chord_threshold: float = 1e-2,
 ) -> BundleAdjustmentResult:
     """Levenberg–Marquardt bundle adjustment with the points eliminated by Schur complement.
 
@@ -97,11 +97,13 @@ def bundle_adjust(
         max_residual: edges with a residual norm above this (px) are masked.
         linear_solver: "auto" (dense up to 64 free poses, sparse above), "dense" or "sparse".
         return_jacobians: also return the per-edge Jacobians at the final state.
-        chord_threshold: dense reduced systems only: once an accepted step lowers the cost
-            by less than this (relative), the following steps keep that step's factorised
-            reduced system and only re-evaluate cost and gradient (chord steps, about a
-            quarter of a full step's work); a rejected chord step returns to full steps.
-            0 turns them off.
+        chord_threshold: dense reduced systems only (≤ 64 free poses), at light damping
+            (λ ≤ 1e-2): when a step's predicted decrease is below this fraction of the cost
+            and below 0.05 × the last actual decrease (fast convergence), its factorised
+            reduced system is kept and the next steps re-evaluate only cost and gradient
+            (chord steps, a lighter pass with no Hessian, GEMM or factorisation); a chord
+            step that converges slower, is rejected or masks more edges returns to full
+            steps. 0 turns them off.
 
     Returns:
         A `BundleAdjustmentResult`. ``status`` is "converged", "max_iterations",
