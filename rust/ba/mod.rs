@@ -213,7 +213,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             continue;
         }
         match red {
-            Reduced::Dense(d) => d.back_substitute(&st, lin, &dpose, &mut dpoint),
+            Reduced::Dense(d) => d.back_substitute(&dpose, &mut dpoint),
             Reduced::Sparse(b) => b.0.back_substitute(&st, lin, &dpose, &mut dpoint),
         }
         let step2: f64 = dpose.iter().map(|v| v * v).sum::<f64>()

@@ -690,6 +690,8 @@ pub struct DenseStep<const D: usize> {
     /// `L_k⁻¹` per point.
     linv: Vec<SMatrix<f64, D, D>>,
     v: Vec<f64>,
+    /// `Ẽᵀ δp`, D per point.
+    t: Vec<f64>,
     stack: MemBuffer,
     /// Whether `s` holds the Cholesky factor of the last `solve` (for `resolve`).
     factored: bool,
@@ -704,6 +706,7 @@ impl<const D: usize> DenseStep<D> {
             h: Vec::new(),
             linv: Vec::new(),
             v: Vec::new(),
+            t: Vec::new(),
             stack: MemBuffer::new(StackReq::EMPTY),
             factored: false,
         };
@@ -721,7 +724,7 @@ impl<const D: usize> DenseStep<D> {
             llt::solve::solve_in_place_scratch::<f64>(n, 1, Par::Seq),
         ]);
         self.n = n;
-        for (v, len) in [(&mut self.s, n * n), (&mut self.et, n * D * m), (&mut self.h, D * m), (&mut self.v, n)] {
+        for (v, len) in [(&mut self.s, n * n), (&mut self.et, n * D * m), (&mut self.h, D * m), (&mut self.v, n), (&mut self.t, D * m)] {
             v.clear();
             v.resize(len, 0.0);
         }
@@ -733,7 +736,8 @@ impl<const D: usize> DenseStep<D> {
 
     /// Bytes held by the buffers.
     pub fn heap_bytes(&self) -> usize {
-        8 * (self.s.len() + self.et.len() + self.h.len() + self.v.len()) + std::mem::size_of_val(self.linv.as_slice())
+        8 * (self.s.len() + self.et.len() + self.h.len() + self.v.len() + self.t.len())
+            + std::mem::size_of_val(self.linv.as_slice())
     }
 
     /// Solves the damped system; returns `Some(δp)` into `dpose`, or `None` when S is not
@@ -871,17 +875,27 @@ impl<const D: usize> DenseStep<D> {
     }
 
     /// `δk = −L⁻ᵀ (h_k + L⁻¹ Σ_a E_aᵀ δp_a)`.
-    pub fn back_substitute(&self, st: &Structure, lin: &Linearization<D>, dpose: &[f64], dpoint: &mut [SVector<f64, D>]) {
-        let items: Vec<_> =
-            st.chunks.iter().cloned().zip(split_at_ends(dpoint, st.chunks.iter().map(|r| r.end))).collect();
-        for_each(items, st.parallel, |(range, out)| {
-            for k in range.clone() {
-                let linv = &self.linv[k];
-                let h = SVector::<f64, D>::from_column_slice(&self.h[D * k..D * k + D]);
-                let t = e_transpose_dp(st, &lin.e, k, dpose);
-                out[k - range.start] = -(linv.transpose() * (h + linv * t));
-            }
-        });
+    /// `δk = −L⁻ᵀ (h_k + Ẽ_kᵀ δp)` (`Ẽ_kᵀ δp = L⁻¹ Σ_a E_aᵀ δp_a`), Ẽᵀ δp as one GEMV.
+    pub fn back_substitute(&mut self, dpose: &[f64], dpoint: &mut [SVector<f64, D>]) {
+        let n = self.n;
+        let m = self.linv.len();
+        if n == 0 {
+            self.t.fill(0.0);
+        } else {
+            matmul(
+                MatMut::from_column_major_slice_mut(&mut self.t, D * m, 1),
+                Accum::Replace,
+                MatRef::from_column_major_slice(&self.et, n, D * m).transpose(),
+                MatRef::from_column_major_slice(dpose, n, 1),
+                1.0,
+                Par::Seq,
+            );
+        }
+        for (k, out) in dpoint.iter_mut().enumerate() {
+            let h = SVector::<f64, D>::from_column_slice(&self.h[D * k..D * k + D]);
+            let t = SVector::<f64, D>::from_column_slice(&self.t[D * k..D * k + D]);
+            *out = -(self.linv[k].transpose() * (h + t));
+        }
     }
 }
 
