@@ -155,6 +155,9 @@ impl Structure {
             column_rows.items.push(b);
             mark[b] = b;
             for &pt in slot_points.row(b) {
+                if column_rows.items.len() - start == n_free - b {
+                    break; // every later slot is in already (dense windows get here fast)
+                }
                 for &a in point_slots.row(pt).iter().filter(|&&a| a > b) {
                     if mark[a] != b {
                         mark[a] = b;
