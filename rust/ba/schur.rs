@@ -338,8 +338,10 @@ impl<const D: usize> Linearization<D> {
 
     /// Sizes every buffer for `st`, reusing the allocations (`compute` overwrites them all).
     pub fn reset(&mut self, st: &Structure) {
+        // Only resized, not cleared: every pass overwrites them all before they are read
+        // (zeroing the megabytes of a pooled workspace cost ~2 % of a window solve).
         fn fit<T: Clone>(v: &mut Vec<T>, n: usize, fill: T) {
-            v.clear();
+            v.truncate(n);
             v.resize(n, fill);
         }
         let n_pe = st.point_edges.items.len();
