@@ -22,7 +22,6 @@ use crate::lie::SE3;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt;
 use faer::linalg::matmul::matmul;
-use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::{Accum, Conj, MatMut, MatRef, Par};
 use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
@@ -682,6 +681,9 @@ fn e_transpose_dp<const D: usize>(st: &Structure, e: &[SMatrix<f64, 6, D>], k: u
     t
 }
 
+/// Column panel width of the dense Schur product (the GEMM micro-kernel's n).
+const PANEL: usize = 8;
+
 /// Dense reduced system for small windows: `S = B − Ẽ Ẽᵀ`, `Ẽ_k = E_k L_k⁻ᵀ`, one
 /// (lower-triangular) matrix product, then an in-place Cholesky; all buffers preallocated.
 pub struct DenseStep<const D: usize> {
@@ -800,17 +802,23 @@ impl<const D: usize> DenseStep<D> {
         let m = lin.c.len();
         let et = MatRef::from_column_major_slice(&self.et, n, D * m);
         let mut s = MatMut::from_column_major_slice_mut(&mut self.s, n, n);
-        triangular::matmul(
-            s.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            et,
-            BlockStructure::Rectangular,
-            et.transpose(),
-            BlockStructure::Rectangular,
-            -1.0,
-            Par::Seq,
-        );
+        // S −= Ẽ Ẽᵀ on the lower triangle, in column panels of PANEL (rows from the panel's
+        // diagonal down): 58 % of the full product's work at n = 48, against 75 % for
+        // faer's recursive triangular product (the strict upper part of each diagonal
+        // block is computed too and never read).
+        let mut c0 = 0;
+        while c0 < n {
+            let w = PANEL.min(n - c0);
+            matmul(
+                s.as_mut().submatrix_mut(c0, c0, n - c0, w),
+                Accum::Add,
+                et.subrows(c0, n - c0),
+                et.subrows(c0, w).transpose(),
+                -1.0,
+                Par::Seq,
+            );
+            c0 += w;
+        }
         // v = g_p − Ẽ h.
         self.v.copy_from_slice(&lin.gp);
         matmul(
