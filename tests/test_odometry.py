@@ -78,7 +78,7 @@ def test_presets_and_overrides():
 @pytest.mark.parametrize("kwargs", [
     dict(frontend="superglue"), dict(refine="magic"), dict(ba__iterations=0),
     dict(bogus=1), dict(keyframe__bogus=1), dict(nosection__x=1), dict(keyframe={"window": 1}),
-    dict(frontend__win_size=8), dict(tracking__min_inliers=2),
+    dict(frontend__win_size=8), dict(tracking__min_inliers=2), dict(ba__chord_threshold=-0.1),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):

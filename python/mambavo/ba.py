@@ -170,6 +170,9 @@ class DifferentiableBA(torch.nn.Module):
             host_pixels=np64(host_pixels),
             max_iterations=self.iterations,
             return_jacobians=True,
+            # `iterations` Gauss-Newton steps, as trained: a truncated solve is not where
+            # chord steps (the same optimum, reached differently) are equivalent.
+            chord_threshold=0.0,
         )
         device = targets.device
 

@@ -224,10 +224,15 @@ class BAConfig:
     outlier_px: float = 3.0
     #: Run a short BA on each new keyframe before triangulating its new points.
     refine_before_triangulation: bool = True
+    #: The solver's chord steps (`bundle_adjust(chord_threshold=...)`); off here: with the
+    #: window's few iterations they made rotation-heavy monocular runs worse (seeds 1/2:
+    #: 18-20 % of the path instead of 7.5 %) and changed nothing elsewhere (session 5).
+    chord_threshold: float = 0.0
 
     def validate(self) -> None:
         _integers(self, "iterations", "n_fixed")
         _positive(self, "iterations", "huber_px", "outlier_px")
+        _non_negative(self, "chord_threshold")
         _check(self.n_fixed in (1, 2), "ba.n_fixed", "1 or 2", self.n_fixed)
 
 

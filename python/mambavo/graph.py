@@ -546,13 +546,14 @@ class PointFrameGraph:
                       outlier_px: float = 3.0, fixed_scale: bool = True,
                       min_parallax_deg: Optional[float] = 1.0,
                       immature_weight: float = 1.0,
-                      depth_sigma: float = 0.0) -> BAReport:
+                      depth_sigma: float = 0.0, chord_threshold: float = 0.0) -> BAReport:
         """Window BA (Rust); writes back poses and inverse depths, prunes outliers.
 
         ``depth_sigma``: relative standard deviation of a depth input; points created from
         depth then keep a prior ``½ (ρ − ρ₀)² / (σ ρ₀)²`` on their inverse depth (in the
         units of a 1-px observation), so the window cannot trade the sensor's metric depth
-        for a better fit of low-parallax noise. 0: depth only initialises points."""
+        for a better fit of low-parallax noise. 0: depth only initialises points.
+        ``chord_threshold``: the solver's chord steps (0: full steps only)."""
         from .solvers import bundle_adjust
 
         nfix_req = n_fixed if fixed_scale else 1
@@ -585,7 +586,8 @@ class PointFrameGraph:
                                 inverse_depth=self.inv_depth[pts], point_hosts=hosts,
                                 host_pixels=self.host_uv[pts], **prior,
                                 max_iterations=int(iterations),
-                                min_depth=1e-6, max_residual=64.0)
+                                min_depth=1e-6, max_residual=64.0,
+                                chord_threshold=float(chord_threshold))
         except ValueError as exc:
             return BAReport(False, "error", message=str(exc))
         if res.status == "degenerate" or not np.all(np.isfinite(res.poses_cw)) or \

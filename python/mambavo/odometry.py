@@ -855,7 +855,8 @@ class Odometry:
         rep = g.bundle_adjust(iterations=max(15, self.config.ba.iterations),
                               huber_px=self.config.ba.huber_px, n_fixed=1,
                               outlier_px=self.config.ba.outlier_px, fixed_scale=False,
-                              min_parallax_deg=mc.min_parallax_deg)
+                              min_parallax_deg=mc.min_parallax_deg,
+                              chord_threshold=self.config.ba.chord_threshold)
         self._stats["ba_runs"] += 1
         if not rep.ok or g.num_points < self.config.init.min_triangulated // 2:
             # Bootstrap failed: restart the initialisation from this frame.
@@ -1099,7 +1100,8 @@ class Odometry:
                            n_fixed=bc.n_fixed, outlier_px=bc.outlier_px,
                            min_parallax_deg=mc.min_parallax_deg,
                            immature_weight=mc.immature_weight,
-                           depth_sigma=mc.depth_sigma)
+                           depth_sigma=mc.depth_sigma,
+                           chord_threshold=bc.chord_threshold)
             g.points_from_depth(rec.index, mc.min_depth, mc.max_depth)
             if bc.refine_before_triangulation:
                 # Refine the new keyframe's pose with the window first, so that the new
