@@ -226,7 +226,8 @@ class BAConfig:
     refine_before_triangulation: bool = True
     #: The solver's chord steps (`bundle_adjust(chord_threshold=...)`); off here: with the
     #: window's few iterations they made rotation-heavy monocular runs worse (seeds 1/2:
-    #: 18-20 % of the path instead of 7.5 %) and changed nothing elsewhere (session 5).
+    #: 18-20 % of the path instead of 7.5 %) and moved the real and slow/fast results by
+    #: at most 0.02 m (session 5).
     chord_threshold: float = 0.0
 
     def validate(self) -> None:
