@@ -247,6 +247,7 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         // A chord step that lowers the cost by masking edges is not trusted (its frozen
         // system did not see them go): it ends the chord steps like a rejected one.
         let masks_more = reused && cand_lin.n_active < lin.n_active;
+        let masks_changed = cand_lin.n_active != lin.n_active;
         if new_cost.is_finite() && new_cost <= cost && !masks_more {
             let decrease = cost - new_cost;
             let gain_ratio = if damping == Damping::Nielsen {
@@ -270,8 +271,9 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
             }
             let converged = decrease <= opts.function_tolerance * cost || step2.sqrt() <= opts.step_tolerance;
             let fast = last_decrease.is_some_and(|last| decrease <= CHORD_MIN_GAIN * last);
-            if reused && !fast && !converged {
-                // The frozen system is stale: back to full steps.
+            if chording && !converged && ((reused && !fast) || masks_changed) {
+                // The frozen system is stale (slow decrease, or the step that froze it
+                // changed the masks): back to full steps.
                 chording = false;
                 lin.compute(&ctx, &poses, &x);
                 lin_is_full = true;
