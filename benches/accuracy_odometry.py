@@ -65,6 +65,11 @@ def main(argv=None) -> int:
     p.add_argument("--refine", nargs="+", default=["none", "gmm"])
     p.add_argument("--synthetic-seeds", type=int, nargs="*", default=[0, 1, 2])
     p.add_argument("--skip-real", action="store_true")
+    p.add_argument("--motions", nargs="+", default=MOTIONS, choices=MOTIONS)
+    p.add_argument("--rotation-rates", type=float, nargs=3, default=None,
+                   metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
+                   help="rates of the rotation-heavy walk instead of the preset's, e.g. "
+                        "0.21 0.73 0.3 (TUM fr1/360's)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -75,11 +80,13 @@ def main(argv=None) -> int:
             if (root / name).is_dir():
                 seq = load_sequence(root / name)
                 rows.append((name, seq.camera, list(seq), seq.ground_truth))
-    for motion in MOTIONS:
+    for motion in args.motions:
+        rates = args.rotation_rates if motion == "rotation" else None
+        label = motion if rates is None else f"{motion} {'/'.join(f'{v:g}' for v in rates)}"
         for seed in args.synthetic_seeds:
             seq = make_sequence(seed=seed, num_frames=90, width=320, height=240,
-                                motion=motion, scene="boxes", noise=1.0)
-            rows.append((f"synthetic {motion} s{seed}", seq.camera,
+                                motion=motion, scene="boxes", noise=1.0, rates=rates)
+            rows.append((f"synthetic {label} s{seed}", seq.camera,
                          [seq[i] for i in range(len(seq))], seq.ground_truth))
 
     configs = [(fe, rf) for fe in args.frontends for rf in args.refine]

@@ -49,9 +49,9 @@ MOTIONS = ["slow", "fast", "rotation"]
 BORDER = 8
 
 
-def synthetic(seed: int, motion: str):
+def synthetic(seed: int, motion: str, rates=None):
     seq = make_sequence(seed=seed, num_frames=90, width=320, height=240, motion=motion,
-                        scene="boxes", noise=1.0)
+                        scene="boxes", noise=1.0, rates=rates if motion == "rotation" else None)
     return seq, [seq[i] for i in range(len(seq))]
 
 
@@ -192,6 +192,10 @@ def main() -> None:
     ap.add_argument("--sigmas", type=float, nargs="+", default=[0.1, 0.25])
     ap.add_argument("--densities", type=int, nargs="+", default=[20, 60],
                     help="new ideal points sampled per frame")
+    ap.add_argument("--rotation-rates", type=float, nargs=3, default=None,
+                    metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
+                    help="rates of the rotation-heavy walk instead of the preset's, e.g. "
+                         "0.21 0.73 0.3 (TUM fr1/360's)")
     ap.add_argument("--json", help="also write the rows as JSON here")
     args = ap.parse_args()
     rows = []
@@ -208,7 +212,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for motion in args.motions:
         for seed in args.seeds:
-            seq, frames = synthetic(seed, motion)
+            seq, frames = synthetic(seed, motion, args.rotation_rates)
             klt = klt_error(seq, frames)
             path = seq.ground_truth.path_length
             for sigma in sorted(set(args.sigmas) | {round(klt["robust_sigma_px"], 2)}):

@@ -228,6 +228,21 @@ def test_motion_profiles_and_clearance():
     assert stats["fast"][0] > 2 * stats["slow"][0]
     assert stats["rotation"][1] > 2 * stats["slow"][1]
     assert stats["rotation"][0] < stats["slow"][0]
+    # Own rates keep the motion's shape: the rotation walk at TUM fr1/360's rates turns
+    # about a third as fast and moves faster; rates=None is the preset exactly.
+    m = random_trajectory(scene, 150, seed=4, fps=fps, motion="rotation", margin=0.4,
+                          rates=(0.21, 0.73, 0.3))
+    r = m[:, :3, :3]
+    rot = rotation_angle(np.swapaxes(r[:-1], 1, 2) @ r[1:]).mean() * fps
+    speed = np.linalg.norm(np.diff(m[:, :3, 3], axis=0), axis=1).mean() * fps
+    assert rot < 0.6 * stats["rotation"][1] and speed > stats["rotation"][0]
+    same = random_trajectory(scene, 150, seed=4, fps=fps, motion="rotation", margin=0.4,
+                             rates=MOTIONS["rotation"])
+    assert np.array_equal(same, random_trajectory(scene, 150, seed=4, fps=fps,
+                                                  motion="rotation", margin=0.4))
+    for bad in [(0.1, 0.2), (0.1, -1.0, 0.2), (0.1, float("nan"), 0.2)]:
+        with pytest.raises(ValueError, match="rates must be"):
+            random_trajectory(scene, 10, seed=4, motion="rotation", rates=bad)
 
 
 def test_scene_kinds_and_validation():

@@ -629,18 +629,27 @@ def _bspline(ctrl: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 def random_trajectory(scene: Scene, num_frames: int, *, seed: int, fps: float = 30.0,
                       motion: str = "slow", margin: float = 0.4, spacing: float = 0.5,
-                      attempts: int = 50) -> np.ndarray:
+                      attempts: int = 50,
+                      rates: Optional[Tuple[float, float, float]] = None) -> np.ndarray:
     """(N, 4, 4) smooth camera-to-world poses that keep ``margin`` metres from surfaces.
 
     A random walk of control points (positions, heading, pitch, roll) every ``spacing``
     seconds is smoothed by a cubic B-spline. ``motion``: ``'slow'``, ``'fast'`` or
     ``'rotation'`` (mostly turning on the spot); see :data:`MOTIONS` for the rates.
+    ``rates``: (translation m/s, yaw rad/s, pitch/roll rad) instead of the motion's own,
+    keeping its shape (e.g. ``motion='rotation', rates=(0.21, 0.73, 0.3)``: TUM fr1/360's
+    rates, turning all the time).
     """
     if motion not in MOTIONS:
         raise ValueError(f"unknown motion {motion!r}; expected one of {tuple(MOTIONS)}")
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
-    speed, yaw_rate, tilt = MOTIONS[motion]
+    if rates is not None:
+        r = np.asarray(rates, dtype=np.float64)
+        if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r < 0):
+            raise ValueError("rates must be three finite numbers >= 0 (translation m/s, yaw "
+                             f"rad/s, pitch/roll rad), got {rates!r}")
+    speed, yaw_rate, tilt = MOTIONS[motion] if rates is None else tuple(float(v) for v in rates)
     rng = np.random.default_rng([seed, 5])
     duration = (num_frames - 1) / fps
     n_ctrl = int(np.ceil(duration / spacing)) + 4
@@ -930,10 +939,12 @@ def make_sequence(seed: int = 0, num_frames: int = 100, *, width: int = 320, hei
                   hfov_deg: float = 70.0, noise: float = 0.0, blur: float = 0.0,
                   exposure: float = 0.0, num_boxes: Optional[int] = None,
                   photo_textures: bool = False, texture_size: int = 512,
-                  margin: float = 0.4) -> SyntheticSequence:
+                  margin: float = 0.4,
+                  rates: Optional[Tuple[float, float, float]] = None) -> SyntheticSequence:
     """A random scene (``scene``: a kind of :data:`SCENE_KINDS` or a :class:`Scene`) and a
     random trajectory through it, rendered by a pinhole camera with horizontal field of
-    view ``hfov_deg`` and the principal point at the image centre."""
+    view ``hfov_deg`` and the principal point at the image centre. ``rates``: see
+    :func:`random_trajectory`."""
     if isinstance(scene, Scene):
         sc = scene
     else:
@@ -941,7 +952,8 @@ def make_sequence(seed: int = 0, num_frames: int = 100, *, width: int = 320, hei
                           texture_size=texture_size)
     f = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
     camera = Camera((f, f, (width - 1) / 2, (height - 1) / 2), width, height)
-    m = random_trajectory(sc, num_frames, seed=seed, fps=fps, motion=motion, margin=margin)
+    m = random_trajectory(sc, num_frames, seed=seed, fps=fps, motion=motion, margin=margin,
+                          rates=rates)
     ts = np.round(np.arange(num_frames) / fps, 6)
     return SyntheticSequence(sc, camera, m, ts, seed=seed, noise=noise, blur=blur,
                              exposure=exposure)
