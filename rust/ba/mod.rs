@@ -175,9 +175,6 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
     let chord_allowed =
         opts.chord_threshold > 0.0 && damping == Damping::Marquardt && matches!(reduced, Some(Reduced::Dense(_)));
     let mut chording = false;
-    // Whether lin's C, E and B belong to the current state (chord steps only refresh the
-    // gradients).
-    let mut lin_is_full = true;
     let mut last_decrease: Option<f64> = None;
     let mut chord_steps = 0;
 
@@ -188,6 +185,10 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         iterations += 1;
         let reused = chording;
         chord_steps += usize::from(reused);
+        if !reused {
+            // Full steps after chord steps start from a full linearisation of this state.
+            lin.refresh(&ctx, &poses, &x);
+        }
         let solved = match red {
             Reduced::Dense(d) if reused => d.resolve(&st, lin, &mut dpose),
             Reduced::Dense(d) => d.solve(&st, lin, lambda.lambda, ABSOLUTE_DAMPING, &mut dpose),
@@ -200,10 +201,6 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
         if solved.is_none() {
             chording = false;
             if reused {
-                if !lin_is_full {
-                    lin.compute(&ctx, &poses, &x);
-                    lin_is_full = true;
-                }
                 continue;
             }
             if !lambda.reject() {
@@ -263,7 +260,6 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
                 std::mem::swap(lin, cand_lin);
             } else {
                 lin.swap_gradient(cand_lin);
-                lin_is_full = false;
             }
             if !reused {
                 // (A chord step keeps the frozen system's λ: full steps resume from it.)
@@ -275,8 +271,6 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
                 // The frozen system is stale (slow decrease, or the step that froze it
                 // changed the masks): back to full steps.
                 chording = false;
-                lin.compute(&ctx, &poses, &x);
-                lin_is_full = true;
             }
             last_decrease = Some(decrease);
             cost = new_cost;
@@ -285,13 +279,9 @@ fn run<const D: usize>(problem: &Problem, opts: &Options, damping: Damping) -> R
                 break;
             }
         } else if reused {
-            // The frozen system no longer gives a decrease: full steps again, from a full
-            // linearisation at the current state (λ unchanged: the next full step decides).
+            // The frozen system no longer gives a decrease: full steps again (λ unchanged:
+            // the next full step decides).
             chording = false;
-            if !lin_is_full {
-                lin.compute(&ctx, &poses, &x);
-                lin_is_full = true;
-            }
         } else {
             chording = false;
             if !lambda.reject() {

@@ -303,6 +303,8 @@ pub struct Linearization<const D: usize> {
     pub rel: Vec<RelativePose>,
     pub cost: f64,
     pub n_active: usize,
+    /// C, E and B are from an earlier state (`swap_gradient`); `refresh` recomputes them.
+    stale: bool,
 }
 
 /// What a pass reads besides the state.
@@ -330,6 +332,7 @@ impl<const D: usize> Linearization<D> {
             rel: Vec::new(),
             cost: 0.0,
             n_active: 0,
+            stale: false,
         };
         lin.reset(st);
         lin
@@ -361,6 +364,7 @@ impl<const D: usize> Linearization<D> {
         fit(&mut self.rel, st.pairs.len(), identity);
         self.cost = 0.0;
         self.n_active = 0;
+        self.stale = false;
     }
 
     /// Bytes held by the buffers.
@@ -384,8 +388,8 @@ impl<const D: usize> Linearization<D> {
     }
 
     /// Only the cost, the gradients (g_k, g_p) and the per-edge residual, mask and robust
-    /// weight at (`poses`, `x`): C, E and B keep what they held (the chord steps' frozen
-    /// Hessian, see `ba::run`).
+    /// weight at (`poses`, `x`), for chord steps (`ba::run`): C, E and B keep what they held
+    /// (stale; the frozen system lives in `DenseStep`).
     pub fn compute_gradient(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
         self.compute_with::<false>(ctx, poses, x);
     }
@@ -401,6 +405,15 @@ impl<const D: usize> Linearization<D> {
         std::mem::swap(&mut self.rel, &mut other.rel);
         std::mem::swap(&mut self.cost, &mut other.cost);
         std::mem::swap(&mut self.n_active, &mut other.n_active);
+        self.stale = true;
+    }
+
+    /// A full linearisation at (`poses`, `x`) if chord steps left C, E and B stale (the
+    /// state must be the one of the last `swap_gradient`).
+    pub fn refresh(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
+        if self.stale {
+            self.compute(ctx, poses, x);
+        }
     }
 
     fn compute_with<const FULL: bool>(&mut self, ctx: &Context, poses: &[SE3], x: &[SVector<f64, D>]) {
@@ -435,6 +448,9 @@ impl<const D: usize> Linearization<D> {
         self.cost = self.partial.iter().map(|p| p.1).sum();
         self.n_active = self.partial.iter().map(|p| p.2).sum();
         self.assemble_poses::<FULL>(st);
+        if FULL {
+            self.stale = false;
+        }
     }
 
     /// B and g_p from the pair sums: with `J_h = −J_t Ad(T_th)` the pair (h, t) contributes
@@ -452,44 +468,33 @@ impl<const D: usize> Linearization<D> {
             }
         };
         for (p, &(h, t)) in st.pairs.iter().enumerate() {
-            let mut packed = [0.0; 21];
-            let mut g = Vector6::zeros();
-            for part in &self.partial {
-                if FULL {
-                    for (o, v) in packed.iter_mut().zip(&part.0[p].0) {
-                        *o += v;
-                    }
-                }
-                g += part.0[p].1;
-            }
-            let a = unpack(&packed);
-            if h == t {
-                // World points (one pose per edge); inverse-depth self edges are never active.
-                if let Some(s) = st.slot(t) {
-                    if FULL {
-                        self.b[st.column_rows.offsets[s]] += a;
-                    }
-                    add_g(s, &g);
-                }
-                continue;
-            }
+            // World points have one pose per edge (h == t); inverse-depth self edges are
+            // never active.
+            let (sh, stt) = if h == t { (None, st.slot(t)) } else { (st.slot(h), st.slot(t)) };
             let ad = &self.rel[p].adjoint;
-            let (sh, stt) = (st.slot(h), st.slot(t));
+            let g = self.partial.iter().fold(Vector6::zeros(), |acc, part| acc + part.0[p].1);
             if let Some(s) = stt {
-                if FULL {
-                    self.b[st.column_rows.offsets[s]] += a;
-                }
                 add_g(s, &g);
             }
             if let Some(s) = sh {
-                if FULL {
-                    let atad = ad.transpose() * a;
-                    self.b[st.column_rows.offsets[s]] += atad * ad;
-                }
                 add_g(s, &-(ad.transpose() * g));
             }
             if !FULL {
                 continue;
+            }
+            let mut packed = [0.0; 21];
+            for part in &self.partial {
+                for (o, v) in packed.iter_mut().zip(&part.0[p].0) {
+                    *o += v;
+                }
+            }
+            let a = unpack(&packed);
+            if let Some(s) = stt {
+                self.b[st.column_rows.offsets[s]] += a;
+            }
+            if let Some(s) = sh {
+                let atad = ad.transpose() * a;
+                self.b[st.column_rows.offsets[s]] += atad * ad;
             }
             if let (Some(sh), Some(stt)) = (sh, stt) {
                 let cross = -(a * ad); // rows of t, columns of h
@@ -684,8 +689,9 @@ fn e_transpose_dp<const D: usize>(st: &Structure, e: &[SMatrix<f64, 6, D>], k: u
 /// Column panel width of the dense Schur product (the GEMM micro-kernel's n).
 const PANEL: usize = 8;
 
-/// Dense reduced system for small windows: `S = B − Ẽ Ẽᵀ`, `Ẽ_k = E_k L_k⁻ᵀ`, one
-/// (lower-triangular) matrix product, then an in-place Cholesky; all buffers preallocated.
+/// Dense reduced system for small windows: `S = B − Ẽ Ẽᵀ`, `Ẽ_k = E_k L_k⁻ᵀ`, as column
+/// panel products of the lower triangle, then an in-place Cholesky; all buffers
+/// preallocated.
 pub struct DenseStep<const D: usize> {
     n: usize,
     /// S, column-major n × n (lower triangle used).
@@ -836,8 +842,8 @@ impl<const D: usize> DenseStep<D> {
         self.solve_factored(dpose)
     }
 
-    /// A chord step: the system of the last successful `solve` (its S factor, L_k⁻¹ and,
-    /// through `lin.e`, its E) with the gradients of `lin` (`h = L⁻¹ g`, `v = g_p − Ẽ h`).
+    /// A chord step: the system of the last successful `solve` (its S factor, L_k⁻¹ and Ẽ)
+    /// with the gradients of `lin` (`h = L⁻¹ g`, `v = g_p − Ẽ h`).
     /// `None` when there is no factor or the step is not finite.
     pub fn resolve(&mut self, st: &Structure, lin: &Linearization<D>, dpose: &mut [f64]) -> Option<()> {
         let n = self.n;
@@ -887,7 +893,6 @@ impl<const D: usize> DenseStep<D> {
         dpose.iter().all(|v| v.is_finite()).then_some(())
     }
 
-    /// `δk = −L⁻ᵀ (h_k + L⁻¹ Σ_a E_aᵀ δp_a)`.
     /// `δk = −L⁻ᵀ (h_k + Ẽ_kᵀ δp)` (`Ẽ_kᵀ δp = L⁻¹ Σ_a E_aᵀ δp_a`), Ẽᵀ δp as one GEMV.
     pub fn back_substitute(&mut self, dpose: &[f64], dpoint: &mut [SVector<f64, D>]) {
         let n = self.n;
