@@ -34,6 +34,7 @@ import platform
 import time
 from typing import Dict, List
 
+import cv2
 import numpy as np
 
 from mambavo.config import Config
@@ -43,7 +44,7 @@ from mambavo.eval.trajectory import Trajectory
 from mambavo.frontends import make_matcher
 from mambavo.frontends.base import MotionHint
 from mambavo.solvers import bundle_adjust
-from mambavo.vo_geometry import from_pose7, invert, to_pose7
+from mambavo.vo_geometry import from_pose7, invert, project, to_pose7
 
 MOTIONS = ["slow", "fast", "rotation"]
 BORDER = 8
@@ -68,16 +69,13 @@ def _depth_at(depth: np.ndarray, uv: np.ndarray):
     return z, smooth
 
 
-def _project(T_cw: np.ndarray, K, X: np.ndarray):
-    fx, fy, cx, cy = K
-    pc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy], 1)
-    return uv, pc[:, 2]
+def _world_points(camera, T_wc: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """World points of pixels ``uv`` at z-depths ``z`` in the camera ``T_wc``."""
+    return camera.unproject(uv, z) @ T_wc[:3, :3].T + T_wc[:3, 3]
 
 
 def _visible(frame, K, T_cw, X, shape):
-    uv, z = _project(T_cw, K, X)
+    uv, z = project(T_cw, X, np.asarray(K))
     h, w = shape
     inside = (z > 0.05) & (uv[:, 0] >= 2) & (uv[:, 0] < w - 2) & (uv[:, 1] >= 2) & \
         (uv[:, 1] < h - 2)
@@ -98,8 +96,8 @@ def klt_error(seq, frames) -> Dict:
     world: Dict[int, np.ndarray] = {}
     errors: List[np.ndarray] = []
     for j, f in enumerate(frames):
-        gray = f.image if f.image.ndim == 2 else \
-            (f.image[..., :3] @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)
+        # The tracker's conversion (Odometry converts RGB input the same way).
+        gray = f.image if f.image.ndim == 2 else cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY)
         hint = None
         if j > 0:
             R = T_cw[j][:3, :3] @ T_wc[j - 1][:3, :3]
@@ -115,10 +113,7 @@ def klt_error(seq, frames) -> Dict:
         if j % 3 == 0:
             new = matcher.make_keyframe()
             z, smooth = _depth_at(f.depth, new.uv)
-            xn = (new.uv[:, 0] - K[2]) / K[0]
-            yn = (new.uv[:, 1] - K[3]) / K[1]
-            Xc = np.stack([xn * z, yn * z, z], 1)
-            Xw = Xc @ T_wc[j][:3, :3].T + T_wc[j][:3, 3]
+            Xw = _world_points(seq.camera, T_wc[j], new.uv, z)
             for i, x, s in zip(new.ids.tolist(), Xw, smooth):
                 if s:
                     world[i] = x
@@ -144,8 +139,7 @@ def ideal_tracks(seq, frames, per_frame: int, rng: np.random.Generator):
                        rng.uniform(BORDER, h - BORDER, per_frame)], 1)
         z, smooth = _depth_at(f.depth, uv)
         uv, z = uv[smooth], z[smooth]
-        Xc = np.stack([(uv[:, 0] - K[2]) / K[0] * z, (uv[:, 1] - K[3]) / K[1] * z, z], 1)
-        X = Xc @ T_wc[k][:3, :3].T + T_wc[k][:3, 3]
+        X = _world_points(seq.camera, T_wc[k], uv, z)
         alive = np.ones(len(X), bool)
         tracks: List[List] = [[] for _ in range(len(X))]
         for j in range(k, len(frames)):
