@@ -644,12 +644,11 @@ def random_trajectory(scene: Scene, num_frames: int, *, seed: int, fps: float = 
         raise ValueError(f"unknown motion {motion!r}; expected one of {tuple(MOTIONS)}")
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
-    if rates is not None:
-        r = np.asarray(rates, dtype=np.float64)
-        if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r < 0):
-            raise ValueError("rates must be three finite numbers >= 0 (translation m/s, yaw "
-                             f"rad/s, pitch/roll rad), got {rates!r}")
-    speed, yaw_rate, tilt = MOTIONS[motion] if rates is None else tuple(float(v) for v in rates)
+    r = np.asarray(MOTIONS[motion] if rates is None else rates, dtype=np.float64)
+    if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r < 0):
+        raise ValueError("rates must be three finite numbers >= 0 (translation m/s, yaw "
+                         f"rad/s, pitch/roll rad), got {rates!r}")
+    speed, yaw_rate, tilt = (float(v) for v in r)
     rng = np.random.default_rng([seed, 5])
     duration = (num_frames - 1) / fps
     n_ctrl = int(np.ceil(duration / spacing)) + 4
