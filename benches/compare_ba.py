@@ -42,6 +42,7 @@ Results go to benches/results/compare_ba.{md,json}.
 from __future__ import annotations
 
 import argparse
+import gc
 import inspect
 import json
 import os
@@ -600,13 +601,25 @@ def run_torch_inv(p, lam):
 # ----------------------------------------------------------------------------------------
 
 
+def without_gc(fn):
+    """Runs fn with Python's cyclic garbage collector collected beforehand and off during
+    the call, as `timeit` does: otherwise a collection of the interpreter's (torch-sized)
+    heap lands in whichever solve happens to allocate the triggering object."""
+    gc.collect()
+    gc.disable()
+    try:
+        return fn()
+    finally:
+        gc.enable()
+
+
 def measure(cases, repeats, warmup):
     """cases: list of (key, fn). Interleaved repetitions (the machine is shared); the median
     time is kept, the other fields come from the last run and are checked to repeat."""
     runs = {k: [] for k, _ in cases}
     for rep in range(warmup + repeats):
         for key, fn in cases:
-            out = fn()
+            out = without_gc(fn)
             if rep >= warmup:
                 runs[key].append(out)
     res = {}
@@ -647,9 +660,9 @@ def worker_main(args):
         req = json.loads(line)
         p = probs[req["problem"]]
         if req["model"] == "3-D points":
-            out = run_mambavo_world(p["world"], req["lam"])
+            out = without_gc(lambda: run_mambavo_world(p["world"], req["lam"]))
         else:
-            out = run_mambavo_inv(p["start"], req["lam"])
+            out = without_gc(lambda: run_mambavo_inv(p["start"], req["lam"]))
         print(json.dumps(out), flush=True)
 
 
@@ -854,7 +867,8 @@ def main():
           f"(loaded at start-up). Total run {elapsed:.0f} s.", "",
           "Time = wall clock of one solve, median of "
           f"{args.repeats} runs (W10, W22; W10 after one warm-up), {args.aux_repeats} (the supplementary 'all edges' "
-          f"windows) or {args.global_repeats} (G200), runs interleaved. "
+          f"windows) or {args.global_repeats} (G200), runs interleaved, Python's garbage collector off during each run "
+          "(as `timeit` does; a collection before each). "
           "Ceres' time includes building its problem (`create_default_ceres_bundle_adjuster`) and the solve. "
           "Costs: ½ Σ‖r‖², unit weights, over the edges with the point > 1e-3 in front of the camera "
           "(mambavo masks z ≤ 1e-3, COLMAP zeroes residuals at z ≤ 0; the status column counts the masked edges), "

@@ -12,6 +12,7 @@ pub mod lie;
 pub mod pnp;
 pub mod posegraph;
 pub mod rng;
+pub mod simd;
 pub mod twoview;
 
 #[cfg(feature = "python")]

@@ -25,6 +25,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Conj, MatMut, MatRef, Par};
 use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
+use crate::simd;
 use std::ops::Range;
 
 pub type Block = SMatrix<f64, 6, 6>;
@@ -442,7 +443,14 @@ impl<const D: usize> Linearization<D> {
             .zip(self.partial.iter_mut())
             .map(|(((((((r, c), g), e), res), rob), act), part)| (r, c, g, e, res, rob, act, part))
             .collect();
+        let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
+            #[cfg(target_arch = "x86_64")]
+            if fma {
+                // SAFETY: the CPU has AVX2 and FMA (checked at run time).
+                unsafe { linearize_chunk_fma::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part) };
+                return;
+            }
             linearize_chunk::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part);
         });
         self.cost = self.partial.iter().map(|p| p.1).sum();
@@ -508,9 +516,33 @@ impl<const D: usize> Linearization<D> {
     }
 }
 
+/// Edges of a point projected ahead of their Jacobians in `linearize_chunk`.
+const PROJECTION_BLOCK: usize = 8;
+
+/// `linearize_chunk` compiled for AVX2 + FMA (see `crate::simd`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn linearize_chunk_fma<const D: usize, const FULL: bool>(
+    ctx: &Context,
+    x: &[SVector<f64, D>],
+    rel: &[RelativePose],
+    range: Range<usize>,
+    c_out: &mut [SMatrix<f64, D, D>],
+    g_out: &mut [SVector<f64, D>],
+    e_out: &mut [SMatrix<f64, 6, D>],
+    res_out: &mut [Vector2<f64>],
+    rob_out: &mut [f64],
+    act_out: &mut [bool],
+    part: &mut ChunkSums,
+) {
+    linearize_chunk::<D, FULL>(ctx, x, rel, range, c_out, g_out, e_out, res_out, rob_out, act_out, part)
+}
+
 /// The fused per-point pass over one chunk of points (`FULL`: also C, E and the pairs' A;
 /// otherwise only the cost and the gradients).
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn linearize_chunk<const D: usize, const FULL: bool>(
     ctx: &Context,
     x: &[SVector<f64, D>],
@@ -545,93 +577,109 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
         } else {
             (usize::MAX, Vector3::zeros())
         };
-        for pe in st.point_edges.range(k) {
-            let er = st.point_edge_refs[pe];
-            let edge = &problem.edges[er.edge as usize];
-            let kt = &problem.intrinsics[edge.frame];
-            let rp = &rel[er.pair as usize];
-            let (pc, scale, depth_ok) = if D == 1 {
-                let rho = xk[0];
-                let p = rp.rotation * bearing + rp.translation * rho;
-                (p, rho, host != edge.frame && rho > 0.0 && p.z > 0.0 && p.z / rho > opts.min_depth)
-            } else {
-                let p = rp.rotation * Vector3::new(xk[0], xk[1 % D], xk[2 % D]) + rp.translation;
-                (p, 1.0, p.z > opts.min_depth)
-            };
-            let iz = 1.0 / pc.z;
-            let (xn, yn) = (pc.x * iz, pc.y * iz);
-            let residual = Vector2::new(kt.fx * xn + kt.cx - edge.target.x, kt.fy * yn + kt.cy - edge.target.y);
-            let i = pe - pe0;
-            let finite = residual.x.is_finite() && residual.y.is_finite();
-            let too_far = opts.max_residual < f64::INFINITY && residual.norm() > opts.max_residual;
-            if !(depth_ok && finite) || too_far {
-                res_out[i] = if finite { residual } else { Vector2::zeros() };
-                rob_out[i] = 0.0;
-                act_out[i] = false;
-                continue;
+        let edges_of_k = st.point_edges.range(k);
+        let mut block_start = edges_of_k.start;
+        while block_start < edges_of_k.end {
+            // The point in each camera of a block of its edges first: their divisions are
+            // independent and pipeline, where one per edge ahead of the Jacobians would
+            // serialise the pass on the divider's latency.
+            let block = block_start..(block_start + PROJECTION_BLOCK).min(edges_of_k.end);
+            block_start = block.end;
+            let mut cam = [(Vector3::zeros(), 0.0); PROJECTION_BLOCK];
+            for (slot, pe) in cam.iter_mut().zip(block.clone()) {
+                let rp = &rel[st.point_edge_refs[pe].pair as usize];
+                let p = if D == 1 {
+                    rp.rotation * bearing + rp.translation * xk[0]
+                } else {
+                    rp.rotation * Vector3::new(xk[0], xk[1 % D], xk[2 % D]) + rp.translation
+                };
+                *slot = (p, 1.0 / p.z);
             }
-            let s = edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y;
-            let (rho_s, drho) = huber(s, edge.huber);
-            res_out[i] = residual;
-            rob_out[i] = drho;
-            act_out[i] = true;
-            *cost += 0.5 * rho_s;
-            *n_active += 1;
-            let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
+            for (&(pc, iz), pe) in cam.iter().zip(block) {
+                let er = st.point_edge_refs[pe];
+                let edge = &problem.edges[er.edge as usize];
+                let kt = &problem.intrinsics[edge.frame];
+                let rp = &rel[er.pair as usize];
+                let (scale, depth_ok) = if D == 1 {
+                    let rho = xk[0];
+                    (rho, host != edge.frame && rho > 0.0 && pc.z > 0.0 && pc.z / rho > opts.min_depth)
+                } else {
+                    (1.0, pc.z > opts.min_depth)
+                };
+                let (xn, yn) = (pc.x * iz, pc.y * iz);
+                let residual = Vector2::new(kt.fx * xn + kt.cx - edge.target.x, kt.fy * yn + kt.cy - edge.target.y);
+                let i = pe - pe0;
+                let finite = residual.x.is_finite() && residual.y.is_finite();
+                let too_far = opts.max_residual < f64::INFINITY && residual.norm() > opts.max_residual;
+                if !(depth_ok && finite) || too_far {
+                    res_out[i] = if finite { residual } else { Vector2::zeros() };
+                    rob_out[i] = 0.0;
+                    act_out[i] = false;
+                    continue;
+                }
+                let s = edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y;
+                let (rho_s, drho) = huber(s, edge.huber);
+                res_out[i] = residual;
+                rob_out[i] = drho;
+                act_out[i] = true;
+                *cost += 0.5 * rho_s;
+                *n_active += 1;
+                let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
 
-            let jt = pose_jacobian(kt, &pc, scale);
-            let (a, gg) = &mut pairs[er.pair as usize];
-            let j0 = jt.row(0).transpose();
-            let j1 = jt.row(1).transpose();
-            *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
-            // dπ/dP = [[fx/z, 0, −fx x/z], [0, fy/z, −fy y/z]]: its zeros are skipped (here,
-            // in A and in J_tᵀ W J_p), as `pose_jacobian`'s: J_t(0, 1) = J_t(1, 0) = 0.
-            let (d00, d02, d11, d12) = (kt.fx * iz, -kt.fx * xn * iz, kt.fy * iz, -kt.fy * yn * iz);
-            let jp: SMatrix<f64, 2, D> = if D == 1 {
-                let t = &rp.translation;
-                SMatrix::from_fn(|r, _| if r == 0 { d00 * t.x + d02 * t.z } else { d11 * t.y + d12 * t.z })
-            } else {
-                let m = &rp.rotation;
-                SMatrix::from_fn(|r, cc| if r == 0 { d00 * m[(0, cc)] + d02 * m[(2, cc)] } else { d11 * m[(1, cc)] + d12 * m[(2, cc)] })
-            };
-            let mut wjp = jp;
-            for cc in 0..D {
-                wjp[(0, cc)] *= w0;
-                wjp[(1, cc)] *= w1;
-            }
-            g += wjp.transpose() * residual;
-            if !FULL {
-                continue;
-            }
-            c += jp.transpose() * wjp;
-            let u = SMatrix::<f64, 6, D>::from_fn(|r, cc| match r {
-                0 => jt[(0, 0)] * wjp[(0, cc)],
-                1 => jt[(1, 1)] * wjp[(1, cc)],
-                _ => jt[(0, r)] * wjp[(0, cc)] + jt[(1, r)] * wjp[(1, cc)],
-            }); // J_tᵀ W J_p, 6×D
-            if er.target_slot != NONE {
-                e[er.target_slot as usize] += u;
-            }
-            if er.host_slot != NONE {
-                e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
-            }
-            // The lower triangle only (A is symmetric), column by column; columns 0 and 1
-            // have one term each and A(1, 0) = 0.
-            let (a0, a1) = (w0 * jt[(0, 0)], w1 * jt[(1, 1)]);
-            a[0] += a0 * jt[(0, 0)];
-            for r in 2..6 {
-                a[r] += a0 * jt[(0, r)];
-            }
-            a[6] += a1 * jt[(1, 1)];
-            for r in 2..6 {
-                a[5 + r] += a1 * jt[(1, r)];
-            }
-            let mut idx = 11;
-            for cc in 2..6 {
-                let (a0, a1) = (w0 * jt[(0, cc)], w1 * jt[(1, cc)]);
-                for r in cc..6 {
-                    a[idx] += a0 * jt[(0, r)] + a1 * jt[(1, r)];
-                    idx += 1;
+                let jt = pose_jacobian(kt, &pc, scale);
+                let (a, gg) = &mut pairs[er.pair as usize];
+                let j0 = jt.row(0).transpose();
+                let j1 = jt.row(1).transpose();
+                *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
+                // dπ/dP = [[fx/z, 0, −fx x/z], [0, fy/z, −fy y/z]]: its zeros are skipped (here,
+                // in A and in J_tᵀ W J_p), as `pose_jacobian`'s: J_t(0, 1) = J_t(1, 0) = 0.
+                let (d00, d02, d11, d12) = (kt.fx * iz, -kt.fx * xn * iz, kt.fy * iz, -kt.fy * yn * iz);
+                let jp: SMatrix<f64, 2, D> = if D == 1 {
+                    let t = &rp.translation;
+                    SMatrix::from_fn(|r, _| if r == 0 { d00 * t.x + d02 * t.z } else { d11 * t.y + d12 * t.z })
+                } else {
+                    let m = &rp.rotation;
+                    SMatrix::from_fn(|r, cc| if r == 0 { d00 * m[(0, cc)] + d02 * m[(2, cc)] } else { d11 * m[(1, cc)] + d12 * m[(2, cc)] })
+                };
+                let mut wjp = jp;
+                for cc in 0..D {
+                    wjp[(0, cc)] *= w0;
+                    wjp[(1, cc)] *= w1;
+                }
+                g += wjp.transpose() * residual;
+                if !FULL {
+                    continue;
+                }
+                c += jp.transpose() * wjp;
+                let u = SMatrix::<f64, 6, D>::from_fn(|r, cc| match r {
+                    0 => jt[(0, 0)] * wjp[(0, cc)],
+                    1 => jt[(1, 1)] * wjp[(1, cc)],
+                    _ => jt[(0, r)] * wjp[(0, cc)] + jt[(1, r)] * wjp[(1, cc)],
+                }); // J_tᵀ W J_p, 6×D
+                if er.target_slot != NONE {
+                    e[er.target_slot as usize] += u;
+                }
+                if er.host_slot != NONE {
+                    e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
+                }
+                // The lower triangle only (A is symmetric), column by column; columns 0 and 1
+                // have one term each and A(1, 0) = 0.
+                let (a0, a1) = (w0 * jt[(0, 0)], w1 * jt[(1, 1)]);
+                a[0] += a0 * jt[(0, 0)];
+                for r in 2..6 {
+                    a[r] += a0 * jt[(0, r)];
+                }
+                a[6] += a1 * jt[(1, 1)];
+                for r in 2..6 {
+                    a[5 + r] += a1 * jt[(1, r)];
+                }
+                let mut idx = 11;
+                for cc in 2..6 {
+                    let (a0, a1) = (w0 * jt[(0, cc)], w1 * jt[(1, cc)]);
+                    for r in cc..6 {
+                        a[idx] += a0 * jt[(0, r)] + a1 * jt[(1, r)];
+                        idx += 1;
+                    }
                 }
             }
         }
@@ -684,6 +732,56 @@ fn e_transpose_dp<const D: usize>(st: &Structure, e: &[SMatrix<f64, 6, D>], k: u
         t += e[st.point_slots.offsets[k] + i].transpose() * d;
     }
     t
+}
+
+/// Per point of `range`: `L⁻¹` (into `li`), `h = L⁻¹ g` and Ẽ's columns `E L⁻ᵀ` (into the
+/// chunk's slices `h` and `et`, Ẽ column-major with `n` rows).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn reduce_points<const D: usize>(
+    st: &Structure,
+    lin: &Linearization<D>,
+    lambda: f64,
+    abs_damping: f64,
+    n: usize,
+    range: Range<usize>,
+    et: &mut [f64],
+    h: &mut [f64],
+    li: &mut [SMatrix<f64, D, D>],
+) {
+    for k in range.clone() {
+        let lk = k - range.start;
+        let linv = point_factor_inverse::<D>(&lin.c[k], lambda, abs_damping);
+        li[lk] = linv;
+        let hk = linv * lin.g[k];
+        h[D * lk..D * lk + D].copy_from_slice(hk.as_slice());
+        let base = lk * D * n;
+        for (i, &slot) in st.point_slots.row(k).iter().enumerate() {
+            let el = lin.e[st.point_slots.offsets[k] + i] * linv.transpose();
+            for cc in 0..D {
+                let col = &mut et[base + cc * n + 6 * slot..base + cc * n + 6 * slot + 6];
+                col.copy_from_slice(el.column(cc).as_slice());
+            }
+        }
+    }
+}
+
+/// `reduce_points` compiled for AVX2 + FMA (see `crate::simd`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn reduce_points_fma<const D: usize>(
+    st: &Structure,
+    lin: &Linearization<D>,
+    lambda: f64,
+    abs_damping: f64,
+    n: usize,
+    range: Range<usize>,
+    et: &mut [f64],
+    h: &mut [f64],
+    li: &mut [SMatrix<f64, D, D>],
+) {
+    reduce_points(st, lin, lambda, abs_damping, n, range, et, h, li)
 }
 
 /// Column panel width of the dense Schur product (the GEMM micro-kernel's n).
@@ -771,22 +869,15 @@ impl<const D: usize> DenseStep<D> {
             .zip(split_at_ends(&mut self.linv, ends()))
             .map(|(((r, et), h), li)| (r, et, h, li))
             .collect();
+        let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, et, h, li)| {
-            for k in range.clone() {
-                let lk = k - range.start;
-                let linv = point_factor_inverse::<D>(&lin.c[k], lambda, abs_damping);
-                li[lk] = linv;
-                let hk = linv * lin.g[k];
-                h[D * lk..D * lk + D].copy_from_slice(hk.as_slice());
-                let base = lk * D * n;
-                for (i, &slot) in st.point_slots.row(k).iter().enumerate() {
-                    let el = lin.e[st.point_slots.offsets[k] + i] * linv.transpose();
-                    for cc in 0..D {
-                        let col = &mut et[base + cc * n + 6 * slot..base + cc * n + 6 * slot + 6];
-                        col.copy_from_slice(el.column(cc).as_slice());
-                    }
-                }
+            #[cfg(target_arch = "x86_64")]
+            if fma {
+                // SAFETY: the CPU has AVX2 and FMA (checked at run time).
+                unsafe { reduce_points_fma(st, lin, lambda, abs_damping, n, range, et, h, li) };
+                return;
             }
+            reduce_points(st, lin, lambda, abs_damping, n, range, et, h, li);
         });
         // S (lower) = B + damping.
         self.s.fill(0.0);

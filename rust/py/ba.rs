@@ -68,7 +68,8 @@ fn bundle_adjust<'py>(
     let tg = float_rows(targets, "targets", &[2], false)?;
     let n_edges = tg.n;
     let w = rows_of(weights, "weights", 2, n_edges)?;
-    if let Some(i) = w.iter().position(|v| *v <= 0.0) {
+    if !w.iter().fold(true, |ok, v| ok & (*v > 0.0)) {
+        let i = w.iter().position(|v| *v <= 0.0).unwrap_or(0);
         return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w[i])));
     }
     let hub = match huber {

@@ -107,7 +107,9 @@ pub fn float_rows(
         .map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?
         .to_vec();
     let row_len: usize = row_shape.iter().product();
-    if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
+    // The branch-free check vectorises; the position is looked up only on failure.
+    if !data.iter().fold(true, |ok, v| ok & v.is_finite()) {
+        let bad = data.iter().position(|v| !v.is_finite()).unwrap_or(0);
         return Err(PyValueError::new_err(format!(
             "{name} must be finite; row {} contains NaN or inf",
             bad / row_len
@@ -267,18 +269,16 @@ pub fn index_array(
     let typed = arr.cast::<numpy::PyArray1<i64>>()?;
     let view = typed.try_readonly()?;
     let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
-    data.iter()
-        .enumerate()
-        .map(|(i, &v)| {
-            if v < 0 || v as u64 >= bound as u64 {
-                Err(PyValueError::new_err(format!(
-                    "{name} must hold indices in [0, {bound}); entry {i} is {v}"
-                )))
-            } else {
-                Ok(v as usize)
-            }
-        })
-        .collect()
+    // One branch-free pass to check, then a plain conversion (a per-entry `Result` costs
+    // several times more on the BA's 10⁴–10⁵ edges).
+    if data.iter().fold(false, |bad, &v| bad | (v as u64 >= bound as u64)) {
+        let i = data.iter().position(|&v| v as u64 >= bound as u64).unwrap_or(0);
+        return Err(PyValueError::new_err(format!(
+            "{name} must hold indices in [0, {bound}); entry {i} is {}",
+            data[i]
+        )));
+    }
+    Ok(data.iter().map(|&v| v as usize).collect())
 }
 
 /// Validates a single row of `len` float64 values (shape `(len,)`, e.g. intrinsics or a

@@ -1,0 +1,27 @@
+//! Runtime CPU dispatch for the scalar hot loops.
+//!
+//! Wheels target baseline x86-64 (SSE2), where nalgebra's small fixed-size products compile
+//! to separate multiplies and adds plus many register copies. A hot loop therefore has a
+//! twin: an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]` that calls the loop,
+//! itself `#[inline(always)]` so that it (and nalgebra's products in it) compiles inside the
+//! feature-enabled frame; callers pick the twin when `fma_available()`. The gain is the
+//! VEX encoding (three-operand instructions, no register copies): Rust never contracts
+//! `a * b + c` into a fused multiply-add, so the twin's results are bit-identical to the
+//! baseline build's.
+
+use std::sync::OnceLock;
+
+/// Whether this CPU has AVX2 and FMA.
+pub fn fma_available() -> bool {
+    static AVAILABLE: OnceLock<bool> = OnceLock::new();
+    *AVAILABLE.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    })
+}
