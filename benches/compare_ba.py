@@ -602,10 +602,10 @@ def run_torch_inv(p, lam):
 
 
 def without_gc(fn):
-    """Runs fn with Python's cyclic garbage collector collected beforehand and off during
-    the call, as `timeit` does: otherwise a collection of the interpreter's (torch-sized)
-    heap lands in whichever solve happens to allocate the triggering object."""
-    gc.collect()
+    """Runs fn with Python's cyclic garbage collector off, as `timeit` does: otherwise a
+    collection of the interpreter's (torch-sized) heap lands in whichever solve happens to
+    allocate the triggering object. (No collection right before the call either: walking
+    that heap evicts the caches, measured +0.4 ms on the 3 ms W10 solve.)"""
     gc.disable()
     try:
         return fn()
@@ -868,7 +868,7 @@ def main():
           "Time = wall clock of one solve, median of "
           f"{args.repeats} runs (W10, W22; W10 after one warm-up), {args.aux_repeats} (the supplementary 'all edges' "
           f"windows) or {args.global_repeats} (G200), runs interleaved, Python's garbage collector off during each run "
-          "(as `timeit` does; a collection before each). "
+          "(as `timeit` does). "
           "Ceres' time includes building its problem (`create_default_ceres_bundle_adjuster`) and the solve. "
           "Costs: ½ Σ‖r‖², unit weights, over the edges with the point > 1e-3 in front of the camera "
           "(mambavo masks z ≤ 1e-3, COLMAP zeroes residuals at z ≤ 0; the status column counts the masked edges), "

@@ -1,6 +1,8 @@
 //! Binding of `ba::solve`: validated numpy in, a dict of numpy arrays out.
 
-use super::validate::{check_positive, check_unit_quaternions, float_rows, index_array, split_rows, to_numpy, to_py_err};
+use super::validate::{
+    check_positive, check_unit_quaternions, float_rows, float_view, index_array, index_view, split_rows, to_numpy, to_py_err,
+};
 use crate::ba::{self, DepthPrior, Edge, LinearSolver, Options, Points, Problem};
 use crate::camera::Pinhole;
 use crate::lie::SE3;
@@ -65,24 +67,28 @@ fn bundle_adjust<'py>(
     }
     check_positive(&k, "intrinsics", 0, "fx")?;
     check_positive(&k, "intrinsics", 1, "fy")?;
-    let tg = float_rows(targets, "targets", &[2], false)?;
+    // Edge arrays are read in place and copied once, into the problem's edges.
+    let tg = float_view(targets, "targets", &[2], false)?;
     let n_edges = tg.n;
-    let w = rows_of(weights, "weights", 2, n_edges)?;
-    if !w.iter().fold(true, |ok, v| ok & (*v > 0.0)) {
-        let i = w.iter().position(|v| *v <= 0.0).unwrap_or(0);
-        return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w[i])));
+    let w = float_view(weights, "weights", &[2], false)?;
+    if w.n != n_edges {
+        return Err(PyValueError::new_err(format!("weights must have {n_edges} rows, got {}", w.n)));
+    }
+    if !w.as_slice().iter().fold(true, |ok, v| ok & (*v > 0.0)) {
+        let i = w.as_slice().iter().position(|v| *v <= 0.0).unwrap_or(0);
+        return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w.as_slice()[i])));
     }
     let hub = match huber {
-        None => vec![f64::INFINITY; n_edges],
+        None => None,
         Some(h) => {
-            let r = float_rows(h, "huber", &[], false)?;
+            let r = float_view(h, "huber", &[], false)?;
             if r.n != n_edges {
                 return Err(PyValueError::new_err(format!("huber must have {n_edges} entries, got {}", r.n)));
             }
-            r.data
+            Some(r)
         }
     };
-    let frames = index_array(edge_frames, "edge_frames", Some(n_edges), n)?;
+    let frames = index_view(edge_frames, "edge_frames", Some(n_edges), n)?;
     for (name, v) in [("initial_lambda", initial_lambda), ("min_depth", min_depth), ("chord_threshold", chord_threshold)] {
         if !(v >= 0.0 && v.is_finite()) {
             return Err(PyValueError::new_err(format!("{name} must be finite and >= 0, got {v}")));
@@ -125,7 +131,7 @@ fn bundle_adjust<'py>(
         }
     };
     let point_dim = if matches!(pts, Points::InverseDepth { .. }) { 1 } else { 3 };
-    let pt_idx = index_array(edge_points, "edge_points", Some(n_edges), pts.len())?;
+    let pt_idx = index_view(edge_points, "edge_points", Some(n_edges), pts.len())?;
     let depth_prior = match (depth_prior, depth_prior_weight) {
         (None, None) => vec![],
         (Some(v), Some(w)) => {
@@ -149,15 +155,19 @@ fn bundle_adjust<'py>(
         n_fixed,
         intrinsics: k.data.chunks(4).map(Pinhole::from_slice).collect(),
         points: pts,
-        edges: (0..n_edges)
-            .map(|i| Edge {
-                point: pt_idx[i],
-                frame: frames[i],
-                target: Vector2::new(tg.data[2 * i], tg.data[2 * i + 1]),
-                weight: Vector2::new(w[2 * i], w[2 * i + 1]),
-                huber: hub[i],
-            })
-            .collect(),
+        edges: {
+            let (pt_idx, frames, tg, w) = (pt_idx.as_slice(), frames.as_slice(), tg.as_slice(), w.as_slice());
+            let hub = hub.as_ref().map(|h| h.as_slice());
+            (0..n_edges)
+                .map(|i| Edge {
+                    point: pt_idx[i] as usize,
+                    frame: frames[i] as usize,
+                    target: Vector2::new(tg[2 * i], tg[2 * i + 1]),
+                    weight: Vector2::new(w[2 * i], w[2 * i + 1]),
+                    huber: hub.map_or(f64::INFINITY, |h| h[i]),
+                })
+                .collect()
+        },
     };
     let opts = Options {
         max_iterations,

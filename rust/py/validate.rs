@@ -61,14 +61,31 @@ impl Rows {
     }
 }
 
+/// A validated float64 array borrowed from Python (read-only, with the GIL held): rows of
+/// `row_len` values. Read it before releasing the GIL; `float_rows` copies it for that.
+pub struct FloatView<'py> {
+    view: numpy::PyReadonlyArrayDyn<'py, f64>,
+    pub n: usize,
+    pub row_len: usize,
+    /// False when the input was a single row without the leading N dimension.
+    pub batched: bool,
+}
+
+impl FloatView<'_> {
+    pub fn as_slice(&self) -> &[f64] {
+        // Contiguity was checked in `float_view`.
+        self.view.as_slice().unwrap_or(&[])
+    }
+}
+
 /// Validates a float64 array of shape `(N, *row_shape)` (or `row_shape` when
-/// `allow_single`), non-empty, C-contiguous and finite.
-pub fn float_rows(
-    obj: &Bound<'_, PyAny>,
+/// `allow_single`), non-empty, C-contiguous and finite, without copying it.
+pub fn float_view<'py>(
+    obj: &Bound<'py, PyAny>,
     name: &str,
     row_shape: &[usize],
     allow_single: bool,
-) -> PyResult<Rows> {
+) -> PyResult<FloatView<'py>> {
     let py = obj.py();
     let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
         let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
@@ -100,12 +117,8 @@ pub fn float_rows(
             "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
         )));
     }
-    let typed = arr.cast::<PyArrayDyn<f64>>()?;
-    let view = typed.try_readonly()?;
-    let data = view
-        .as_slice()
-        .map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?
-        .to_vec();
+    let view = arr.cast::<PyArrayDyn<f64>>()?.try_readonly()?;
+    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
     let row_len: usize = row_shape.iter().product();
     // The branch-free check vectorises; the position is looked up only on failure.
     if !data.iter().fold(true, |ok, v| ok & v.is_finite()) {
@@ -115,7 +128,18 @@ pub fn float_rows(
             bad / row_len
         )));
     }
-    Ok(Rows { data, n, row_len, batched })
+    Ok(FloatView { view, n, row_len, batched })
+}
+
+/// `float_view`, copied out of Python.
+pub fn float_rows(
+    obj: &Bound<'_, PyAny>,
+    name: &str,
+    row_shape: &[usize],
+    allow_single: bool,
+) -> PyResult<Rows> {
+    let v = float_view(obj, name, row_shape, allow_single)?;
+    Ok(Rows { data: v.as_slice().to_vec(), n: v.n, row_len: v.row_len, batched: v.batched })
 }
 
 /// Checks that every row holds a unit quaternion `[qx qy qz qw]` at `offset`.
@@ -235,13 +259,24 @@ pub fn split_rows<'py>(
     Ok(arrays)
 }
 
-/// Validates a 1-D int64 index array of length `len` (when given) with values in `0..bound`.
-pub fn index_array(
-    obj: &Bound<'_, PyAny>,
+/// A validated int64 index array borrowed from Python (see `FloatView`).
+pub struct IndexView<'py>(numpy::PyReadonlyArray1<'py, i64>);
+
+impl IndexView<'_> {
+    /// The indices, each checked to be in `[0, bound)`.
+    pub fn as_slice(&self) -> &[i64] {
+        self.0.as_slice().unwrap_or(&[])
+    }
+}
+
+/// Validates a 1-D int64 array (of length `len` when given) of indices in `[0, bound)`,
+/// without copying it.
+pub fn index_view<'py>(
+    obj: &Bound<'py, PyAny>,
     name: &str,
     len: Option<usize>,
     bound: usize,
-) -> PyResult<Vec<usize>> {
+) -> PyResult<IndexView<'py>> {
     let py = obj.py();
     let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
         let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
@@ -266,11 +301,10 @@ pub fn index_array(
             "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
         )));
     }
-    let typed = arr.cast::<numpy::PyArray1<i64>>()?;
-    let view = typed.try_readonly()?;
+    let view = arr.cast::<numpy::PyArray1<i64>>()?.try_readonly()?;
     let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?;
-    // One branch-free pass to check, then a plain conversion (a per-entry `Result` costs
-    // several times more on the BA's 10⁴–10⁵ edges).
+    // One branch-free pass (a per-entry `Result` while converting cost several times more on
+    // the BA's 10⁴–10⁵ edges).
     if data.iter().fold(false, |bad, &v| bad | (v as u64 >= bound as u64)) {
         let i = data.iter().position(|&v| v as u64 >= bound as u64).unwrap_or(0);
         return Err(PyValueError::new_err(format!(
@@ -278,7 +312,17 @@ pub fn index_array(
             data[i]
         )));
     }
-    Ok(data.iter().map(|&v| v as usize).collect())
+    Ok(IndexView(view))
+}
+
+/// `index_view`, converted to `usize`.
+pub fn index_array(
+    obj: &Bound<'_, PyAny>,
+    name: &str,
+    len: Option<usize>,
+    bound: usize,
+) -> PyResult<Vec<usize>> {
+    Ok(index_view(obj, name, len, bound)?.as_slice().iter().map(|&v| v as usize).collect())
 }
 
 /// Validates a single row of `len` float64 values (shape `(len,)`, e.g. intrinsics or a
