@@ -627,6 +627,7 @@ def measure(cases, repeats, warmup):
         r = dict(outs[-1])
         times = [o["time"] for o in outs]
         r["time"] = statistics.median(times)
+        r["time_min"] = min(times)
         r["times"] = times
         r["repeatable"] = all(o["iterations"] == r["iterations"] and o["final"] == r["final"] for o in outs)
         for extra in ("cpu", "setup_time", "solve_time", "ceres_total_time"):
@@ -761,12 +762,14 @@ def fmt_cost(c):
 
 def table(rows):
     head = ("| problem | solver | points | λ0 | threads | time (ms) | CPU (ms) | iterations | ms / iteration | "
-            "initial cost | final cost | final vs Ceres (rel.) | time ratio vs mambavo | CPU ratio | status |")
-    lines = [head, "|" + "---|" * 15]
+            "initial cost | final cost | final vs Ceres (rel.) | time ratio vs mambavo | CPU ratio | "
+            "fastest run (ms) | ratio of fastest runs | status |")
+    lines = [head, "|" + "---|" * 17]
     for r in rows:
         rel = "" if r.get("rel_ceres") is None else f"{r['rel_ceres']:+.1e}"
         ratio = "" if r.get("ratio") is None else f"{r['ratio']:.2f}×"
         cpu_ratio = "" if r.get("cpu_ratio") is None else f"{r['cpu_ratio']:.2f}×"
+        ratio_min = "" if r.get("ratio_min") is None else f"{r['ratio_min']:.2f}×"
         status = r["status"]
         if r.get("masked"):
             status += f"; {r['masked']} edge(s) masked (z ≤ 1e-3) at the end"
@@ -778,13 +781,16 @@ def table(rows):
             f"| {r['problem']} | {r['solver']} | {r['model']} | {r['lam']:g} | {r['threads']} | "
             f"{1e3 * r['time']:.1f} | {1e3 * r['cpu']:.1f} | {r['iterations']} | "
             f"{1e3 * r['time'] / max(r['iterations'], 1):.2f} | "
-            f"{fmt_cost(r['initial'])} | {fmt_cost(r['final'])} | {rel} | {ratio} | {cpu_ratio} | {status} |")
+            f"{fmt_cost(r['initial'])} | {fmt_cost(r['final'])} | {rel} | {ratio} | {cpu_ratio} | "
+            f"{1e3 * r['time_min']:.1f} | {ratio_min} | {status} |")
     return "\n".join(lines)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5, help="timed runs per window case (median)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per case of W22 (median)")
+    ap.add_argument("--w10-repeats", type=int, default=21,
+                    help="timed runs per case of W10 (median; a few ms each, so more runs against the noise)")
     ap.add_argument("--global-repeats", type=int, default=3, help="timed runs per global case (median)")
     ap.add_argument("--aux-repeats", type=int, default=3,
                     help="timed runs per case of the supplementary 'all edges' windows (median)")
@@ -821,7 +827,8 @@ def main():
                           lambda: run_torch_inv(p["start"], LAMBDA_MAIN)))
         # One warm-up run for the 10-frame windows only (tens of ms); the larger solves take
         # ≥ 0.3 s and are timed from their first run.
-        reps = args.global_repeats if not win else (args.aux_repeats if "all edges" in p["name"] else args.repeats)
+        reps = (args.global_repeats if not win else args.aux_repeats if "all edges" in p["name"]
+                else args.w10_repeats if p["name"] == "W10" else args.repeats)
         res = measure(cases, reps, 1 if p["name"].startswith("W10") else 0)
         for (solver, model, lam, threads), r in res.items():
             rows.append(dict(problem=p["name"], solver=solver, model=model, lam=lam, threads=threads, **r))
@@ -841,6 +848,7 @@ def main():
                 ref = [q for q in rows if q["problem"] == r["problem"] and q["solver"] == "mambavo"
                        and q["threads"] == 1 and q["model"] == "3-D points" and q["lam"] == r["lam"]]
             r["ratio"] = r["time"] / ref[0]["time"] if ref else None
+            r["ratio_min"] = r["time_min"] / ref[0]["time_min"] if ref else None
             r["cpu_ratio"] = r["cpu"] / ref[0]["cpu"] if ref else None
         ce = [q for q in rows if q["problem"] == r["problem"] and q["solver"] == "Ceres" and q["lam"] == r["lam"]]
         if not ce:
@@ -866,7 +874,7 @@ def main():
           f"(Ceres {pycolmap.__ceres_version__}); mambavo extension `{core_file.name}` modified {core_built} "
           f"(loaded at start-up). Total run {elapsed:.0f} s.", "",
           "Time = wall clock of one solve, median of "
-          f"{args.repeats} runs (W10, W22; W10 after one warm-up), {args.aux_repeats} (the supplementary 'all edges' "
+          f"{args.w10_repeats} runs (W10, after one warm-up), {args.repeats} (W22), {args.aux_repeats} (the supplementary 'all edges' "
           f"windows) or {args.global_repeats} (G200), runs interleaved, Python's garbage collector off during each run "
           "(as `timeit` does). "
           "Ceres' time includes building its problem (`create_default_ceres_bundle_adjuster`) and the solve. "
@@ -877,7 +885,9 @@ def main():
           "Stopping: relative cost decrease < 1e-10 on an accepted step for all solvers (Ceres' gradient and parameter "
           "tolerances off), at most 200 iterations; λ0 as shown (Ceres: initial_trust_region_radius = 1/λ0). "
           "The comparison rows use λ0 = 1e-4, both libraries' default; the λ0 = 1 rows show the sensitivity to it. 'time ratio vs mambavo' = this row's time / mambavo's "
-          "(1 thread, same problem, same point model — Ceres against mambavo on 3-D points — and same λ0).", "",
+          "(1 thread, same problem, same point model — Ceres against mambavo on 3-D points — and same λ0). "
+          "'ratio of fastest runs' = the same with each row's fastest run, the least disturbed by the other "
+          "tenants of the machine (timeit's advice).", "",
           table(rows), ""]
     md.append("Ceres checks (from its summaries): " + "; ".join(
         f"{r['problem']} λ0={r['lam']:g}: {r['linear_solver']} ({r['sparse_library']}), {r['threads_used']} thread, "

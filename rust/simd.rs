@@ -9,19 +9,30 @@
 //! `a * b + c` into a fused multiply-add, so the twin's results are bit-identical to the
 //! baseline build's.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
 
-/// Whether this CPU has AVX2 and FMA.
+static BASELINE_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Tests: makes `fma_available` false, so every hot loop runs its baseline build (the
+/// twins must give identical results; `tests/ba.rs` checks it).
+#[doc(hidden)]
+pub fn set_baseline_only(on: bool) {
+    BASELINE_ONLY.store(on, Ordering::Relaxed);
+}
+
+/// Whether this CPU has AVX2 and FMA (and the twins are not switched off).
 pub fn fma_available() -> bool {
     static AVAILABLE: OnceLock<bool> = OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    })
+    !BASELINE_ONLY.load(Ordering::Relaxed)
+        && *AVAILABLE.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        })
 }

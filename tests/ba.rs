@@ -124,6 +124,36 @@ fn results_do_not_depend_on_the_thread_count() {
 }
 
 #[test]
+fn cpu_dispatched_builds_give_bit_identical_results() {
+    // The AVX2 twins of the fused pass and the point reduction (`mambavo_core::simd`) must
+    // not change a bit: no fused multiply-adds, same operation order. Other tests may run
+    // meanwhile; with identical builds the switch cannot change their results either.
+    let clean = window(10, 96, 2, 1.0, 0.0, 3);
+    let outliers = window(10, 40, 2, 1.0, 0.1, 5); // Huber
+    let mut chord_steps = 0;
+    for problem in [&clean.start, &synthetic::to_world(&clean.start), &outliers.start, &synthetic::to_world(&outliers.start)] {
+        let run = |baseline| {
+            mambavo_core::simd::set_baseline_only(baseline);
+            let sol = ba::solve(problem, &Options::default()).unwrap();
+            mambavo_core::simd::set_baseline_only(false);
+            sol
+        };
+        let (twin, baseline) = (run(false), run(true));
+        assert!(twin.iterations > 2);
+        chord_steps += twin.chord_steps;
+        assert_eq!(twin.iterations, baseline.iterations);
+        assert_eq!(twin.final_cost.to_bits(), baseline.final_cost.to_bits());
+        assert_eq!(twin.poses, baseline.poses);
+        assert_eq!(twin.residuals, baseline.residuals);
+        match (&twin.points, &baseline.points) {
+            (Points::World(a), Points::World(b)) => assert_eq!(a, b),
+            (a, b) => assert_eq!(depths(a), depths(b)),
+        }
+    }
+    assert!(chord_steps > 0);
+}
+
+#[test]
 fn degenerate_inputs_give_a_status_not_nan() {
     // A pose without edges, and points at infinity (ρ = 0, no parallax information).
     let mut scene = window(6, 10, 2, 0.5, 0.0, 6);
