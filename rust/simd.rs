@@ -2,7 +2,7 @@
 //!
 //! Wheels target baseline x86-64 (SSE2), where nalgebra's small fixed-size products compile
 //! to separate multiplies and adds plus many register copies. A hot loop therefore has a
-//! twin: an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]` that calls the loop,
+//! twin (`with_avx2_twin!`): an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]` that calls the loop,
 //! itself `#[inline(always)]` so that it (and nalgebra's products in it) compiles inside the
 //! feature-enabled frame; callers pick the twin when `fma_available()`. The gain is the
 //! VEX encoding (three-operand instructions, no register copies): Rust never contracts
@@ -36,3 +36,26 @@ pub fn fma_available() -> bool {
             }
         })
 }
+
+/// Defines a hot function, `#[inline(always)]`, and its twin `$twin` compiled for AVX2 +
+/// FMA (x86-64 only; an `unsafe fn`: call it only when `fma_available()`).
+macro_rules! with_avx2_twin {
+    (
+        $(#[$attr:meta])*
+        fn $name:ident<$(const $g:ident: $gt:ty),*>($($arg:ident: $ty:ty),* $(,)?) $body:block
+        twin $twin:ident;
+    ) => {
+        $(#[$attr])*
+        #[inline(always)]
+        fn $name<$(const $g: $gt),*>($($arg: $ty),*) $body
+
+        #[doc = concat!("`", stringify!($name), "` compiled for AVX2 + FMA (see `crate::simd`).")]
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $twin<$(const $g: $gt),*>($($arg: $ty),*) {
+            $name::<$($g),*>($($arg),*)
+        }
+    };
+}
+pub(crate) use with_avx2_twin;

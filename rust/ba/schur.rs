@@ -25,7 +25,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Conj, MatMut, MatRef, Par};
 use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
-use crate::simd;
+use crate::simd::{self, with_avx2_twin};
 use std::ops::Range;
 
 pub type Block = SMatrix<f64, 6, 6>;
@@ -519,30 +519,10 @@ impl<const D: usize> Linearization<D> {
 /// Edges of a point projected ahead of their Jacobians in `linearize_chunk`.
 const PROJECTION_BLOCK: usize = 8;
 
-/// `linearize_chunk` compiled for AVX2 + FMA (see `crate::simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn linearize_chunk_fma<const D: usize, const FULL: bool>(
-    ctx: &Context,
-    x: &[SVector<f64, D>],
-    rel: &[RelativePose],
-    range: Range<usize>,
-    c_out: &mut [SMatrix<f64, D, D>],
-    g_out: &mut [SVector<f64, D>],
-    e_out: &mut [SMatrix<f64, 6, D>],
-    res_out: &mut [Vector2<f64>],
-    rob_out: &mut [f64],
-    act_out: &mut [bool],
-    part: &mut ChunkSums,
-) {
-    linearize_chunk::<D, FULL>(ctx, x, rel, range, c_out, g_out, e_out, res_out, rob_out, act_out, part)
-}
-
+with_avx2_twin! {
 /// The fused per-point pass over one chunk of points (`FULL`: also C, E and the pairs' A;
 /// otherwise only the cost and the gradients).
 #[allow(clippy::too_many_arguments)]
-#[inline(always)]
 fn linearize_chunk<const D: usize, const FULL: bool>(
     ctx: &Context,
     x: &[SVector<f64, D>],
@@ -700,6 +680,8 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
         g_out[k - range.start] = g;
     }
 }
+twin linearize_chunk_fma;
+}
 
 /// The damped point block's Cholesky factor `L` (C + damping = L Lᵀ), inverted; zero for a
 /// point with no active edge or a failed factorisation (its update is then zero).
@@ -734,10 +716,10 @@ fn e_transpose_dp<const D: usize>(st: &Structure, e: &[SMatrix<f64, 6, D>], k: u
     t
 }
 
+with_avx2_twin! {
 /// Per point of `range`: `L⁻¹` (into `li`), `h = L⁻¹ g` and Ẽ's columns `E L⁻ᵀ` (into the
 /// chunk's slices `h` and `et`, Ẽ column-major with `n` rows).
 #[allow(clippy::too_many_arguments)]
-#[inline(always)]
 fn reduce_points<const D: usize>(
     st: &Structure,
     lin: &Linearization<D>,
@@ -765,23 +747,7 @@ fn reduce_points<const D: usize>(
         }
     }
 }
-
-/// `reduce_points` compiled for AVX2 + FMA (see `crate::simd`).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn reduce_points_fma<const D: usize>(
-    st: &Structure,
-    lin: &Linearization<D>,
-    lambda: f64,
-    abs_damping: f64,
-    n: usize,
-    range: Range<usize>,
-    et: &mut [f64],
-    h: &mut [f64],
-    li: &mut [SMatrix<f64, D, D>],
-) {
-    reduce_points(st, lin, lambda, abs_damping, n, range, et, h, li)
+twin reduce_points_fma;
 }
 
 /// Column panel width of the dense Schur product (the GEMM micro-kernel's n).
