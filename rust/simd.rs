@@ -2,9 +2,10 @@
 //!
 //! Wheels target baseline x86-64 (SSE2), where nalgebra's small fixed-size products compile
 //! to separate multiplies and adds plus many register copies. A hot loop therefore has a
-//! twin (`with_avx2_twin!`): an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]` that calls the loop,
-//! itself `#[inline(always)]` so that it (and nalgebra's products in it) compiles inside the
-//! feature-enabled frame; callers pick the twin when `fma_available()`. The gain is the
+//! twin (`with_avx2_twin!`): an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]`
+//! that calls the loop, itself `#[inline(always)]` so that it (and nalgebra's products in
+//! it) compiles inside the feature-enabled frame; callers pick the twin when
+//! `fma_available()`. The gain is the
 //! VEX encoding (three-operand instructions, no register copies): Rust never contracts
 //! `a * b + c` into a fused multiply-add, so the twin's results are bit-identical to the
 //! baseline build's.
