@@ -4,8 +4,8 @@
 //! to separate multiplies and adds plus many register copies. A hot loop therefore has a
 //! twin (`with_avx2_twin!`): an `unsafe fn` with `#[target_feature(enable = "avx2,fma")]`
 //! that calls the loop, itself `#[inline(always)]` so that it (and nalgebra's products in
-//! it) compiles inside the feature-enabled frame; callers pick the twin when
-//! `fma_available()`. The gain is the
+//! it) compiles inside the feature-enabled frame; the macro's dispatcher picks the twin
+//! when `fma_available()`. The gain is the
 //! VEX encoding (three-operand instructions, no register copies): Rust never contracts
 //! `a * b + c` into a fused multiply-add, so the twin's results are bit-identical to the
 //! baseline build's.
@@ -38,13 +38,14 @@ pub fn fma_available() -> bool {
         })
 }
 
-/// Defines a hot function, `#[inline(always)]`, and its twin `$twin` compiled for AVX2 +
-/// FMA (x86-64 only; an `unsafe fn`: call it only when `fma_available()`).
+/// Defines a hot function, `#[inline(always)]`; its twin `$twin` compiled for AVX2 + FMA
+/// (x86-64 only); and `$dispatch(fma, ..)`, which runs the twin when `fma` (the caller's
+/// `fma_available()`, read once per pass) and the baseline build otherwise.
 macro_rules! with_avx2_twin {
     (
         $(#[$attr:meta])*
         fn $name:ident<$(const $g:ident: $gt:ty),*>($($arg:ident: $ty:ty),* $(,)?) $body:block
-        twin $twin:ident;
+        twin $twin:ident, dispatch $dispatch:ident;
     ) => {
         $(#[$attr])*
         #[inline(always)]
@@ -55,6 +56,19 @@ macro_rules! with_avx2_twin {
         #[target_feature(enable = "avx2,fma")]
         #[allow(clippy::too_many_arguments)]
         unsafe fn $twin<$(const $g: $gt),*>($($arg: $ty),*) {
+            $name::<$($g),*>($($arg),*)
+        }
+
+        #[doc = concat!("`", stringify!($name), "`, its AVX2 twin when `fma`.")]
+        #[allow(clippy::too_many_arguments)]
+        #[inline(always)]
+        fn $dispatch<$(const $g: $gt),*>(fma: bool, $($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            if fma {
+                // SAFETY: `fma` comes from `fma_available()`: the CPU has AVX2 and FMA.
+                return unsafe { $twin::<$($g),*>($($arg),*) };
+            }
+            let _ = fma;
             $name::<$($g),*>($($arg),*)
         }
     };

@@ -445,13 +445,7 @@ impl<const D: usize> Linearization<D> {
             .collect();
         let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
-            #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: the CPU has AVX2 and FMA (checked at run time).
-                unsafe { linearize_chunk_fma::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part) };
-                return;
-            }
-            linearize_chunk::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part);
+            linearize_chunk_dispatch::<D, FULL>(fma, ctx, x, rel, range, c, g, e, res, rob, act, part);
         });
         self.cost = self.partial.iter().map(|p| p.1).sum();
         self.n_active = self.partial.iter().map(|p| p.2).sum();
@@ -680,7 +674,7 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
         g_out[k - range.start] = g;
     }
 }
-twin linearize_chunk_fma;
+twin linearize_chunk_fma, dispatch linearize_chunk_dispatch;
 }
 
 /// The damped point block's Cholesky factor `L` (C + damping = L Lᵀ), inverted; zero for a
@@ -747,7 +741,7 @@ fn reduce_points<const D: usize>(
         }
     }
 }
-twin reduce_points_fma;
+twin reduce_points_fma, dispatch reduce_points_dispatch;
 }
 
 /// Column panel width of the dense Schur product (the GEMM micro-kernel's n).
@@ -837,13 +831,7 @@ impl<const D: usize> DenseStep<D> {
             .collect();
         let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, et, h, li)| {
-            #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: the CPU has AVX2 and FMA (checked at run time).
-                unsafe { reduce_points_fma(st, lin, lambda, abs_damping, n, range, et, h, li) };
-                return;
-            }
-            reduce_points(st, lin, lambda, abs_damping, n, range, et, h, li);
+            reduce_points_dispatch(fma, st, lin, lambda, abs_damping, n, range, et, h, li);
         });
         // S (lower) = B + damping.
         self.s.fill(0.0);
