@@ -39,8 +39,8 @@ pub fn fma_available() -> bool {
 }
 
 /// Defines a hot function, `#[inline(always)]`; its twin `$twin` compiled for AVX2 + FMA
-/// (x86-64 only); and `$dispatch(fma, ..)`, which runs the twin when `fma` (the caller's
-/// `fma_available()`, read once per pass) and the baseline build otherwise.
+/// (x86-64 only); and `$dispatch(..)`, which runs the twin when `fma_available()` and the
+/// baseline build otherwise.
 macro_rules! with_avx2_twin {
     (
         $(#[$attr:meta])*
@@ -59,16 +59,15 @@ macro_rules! with_avx2_twin {
             $name::<$($g),*>($($arg),*)
         }
 
-        #[doc = concat!("`", stringify!($name), "`, its AVX2 twin when `fma`.")]
+        #[doc = concat!("`", stringify!($name), "`, its AVX2 twin where the CPU has it.")]
         #[allow(clippy::too_many_arguments)]
         #[inline(always)]
-        fn $dispatch<$(const $g: $gt),*>(fma: bool, $($arg: $ty),*) {
+        fn $dispatch<$(const $g: $gt),*>($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
-            if fma {
-                // SAFETY: `fma` comes from `fma_available()`: the CPU has AVX2 and FMA.
+            if $crate::simd::fma_available() {
+                // SAFETY: the CPU has AVX2 and FMA (checked just above).
                 return unsafe { $twin::<$($g),*>($($arg),*) };
             }
-            let _ = fma;
             $name::<$($g),*>($($arg),*)
         }
     };

@@ -25,7 +25,7 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Conj, MatMut, MatRef, Par};
 use nalgebra::{SMatrix, SVector, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
-use crate::simd::{self, with_avx2_twin};
+use crate::simd::with_avx2_twin;
 use std::ops::Range;
 
 pub type Block = SMatrix<f64, 6, 6>;
@@ -443,9 +443,8 @@ impl<const D: usize> Linearization<D> {
             .zip(self.partial.iter_mut())
             .map(|(((((((r, c), g), e), res), rob), act), part)| (r, c, g, e, res, rob, act, part))
             .collect();
-        let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, c, g, e, res, rob, act, part)| {
-            linearize_chunk_dispatch::<D, FULL>(fma, ctx, x, rel, range, c, g, e, res, rob, act, part);
+            linearize_chunk_dispatch::<D, FULL>(ctx, x, rel, range, c, g, e, res, rob, act, part);
         });
         self.cost = self.partial.iter().map(|p| p.1).sum();
         self.n_active = self.partial.iter().map(|p| p.2).sum();
@@ -829,9 +828,8 @@ impl<const D: usize> DenseStep<D> {
             .zip(split_at_ends(&mut self.linv, ends()))
             .map(|(((r, et), h), li)| (r, et, h, li))
             .collect();
-        let fma = simd::fma_available();
         for_each(items, st.parallel, |(range, et, h, li)| {
-            reduce_points_dispatch(fma, st, lin, lambda, abs_damping, n, range, et, h, li);
+            reduce_points_dispatch(st, lin, lambda, abs_damping, n, range, et, h, li);
         });
         // S (lower) = B + damping.
         self.s.fill(0.0);

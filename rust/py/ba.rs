@@ -2,6 +2,7 @@
 
 use super::validate::{
     check_positive, check_unit_quaternions, float_rows, float_view, index_array, index_view, split_rows, to_numpy, to_py_err,
+    FloatView,
 };
 use crate::ba::{self, DepthPrior, Edge, LinearSolver, Options, Points, Problem};
 use crate::camera::Pinhole;
@@ -12,12 +13,12 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-fn rows_of(obj: &Bound<'_, PyAny>, name: &str, len: usize, expected: usize) -> PyResult<Vec<f64>> {
-    let r = float_rows(obj, name, &[len], false)?;
+fn rows_of<'py>(obj: &Bound<'py, PyAny>, name: &str, len: usize, expected: usize) -> PyResult<FloatView<'py>> {
+    let r = float_view(obj, name, &[len], false)?;
     if r.n != expected {
         return Err(PyValueError::new_err(format!("{name} must have {expected} rows, got {}", r.n)));
     }
-    Ok(r.data)
+    Ok(r)
 }
 
 /// bundle_adjust(poses_cw, intrinsics, n_fixed, edge_points, edge_frames, targets, weights,
@@ -70,10 +71,7 @@ fn bundle_adjust<'py>(
     // Edge arrays are read in place and copied once, into the problem's edges.
     let tg = float_view(targets, "targets", &[2], false)?;
     let n_edges = tg.n;
-    let w = float_view(weights, "weights", &[2], false)?;
-    if w.n != n_edges {
-        return Err(PyValueError::new_err(format!("weights must have {n_edges} rows, got {}", w.n)));
-    }
+    let w = rows_of(weights, "weights", 2, n_edges)?;
     if !w.as_slice().iter().fold(true, |ok, v| ok & (*v > 0.0)) {
         let i = w.as_slice().iter().position(|v| *v <= 0.0).unwrap_or(0);
         return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w.as_slice()[i])));
@@ -115,7 +113,7 @@ fn bundle_adjust<'py>(
             let uv = rows_of(uv, "host_pixels", 2, m)?;
             Points::InverseDepth {
                 host: hosts,
-                pixel: uv.chunks(2).map(|c| Vector2::new(c[0], c[1])).collect(),
+                pixel: uv.as_slice().chunks(2).map(|c| Vector2::new(c[0], c[1])).collect(),
                 inverse_depth: z.data,
             }
         }
