@@ -79,6 +79,7 @@ def test_presets_and_overrides():
     dict(frontend="superglue"), dict(refine="magic"), dict(ba__iterations=0),
     dict(bogus=1), dict(keyframe__bogus=1), dict(nosection__x=1), dict(keyframe={"window": 1}),
     dict(frontend__win_size=8), dict(tracking__min_inliers=2), dict(ba__chord_threshold=-0.1),
+    dict(ba__anchor_keyframes=-1), dict(ba__n_fixed_anchored=3), dict(ba__anchor_keyframes=1.5),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
@@ -217,6 +218,18 @@ def test_slow_motion_ate_within_1_percent(slow_seq):
 def test_fast_motion_ate_within_1_percent(fast_seq):
     res, rel = _accuracy(*fast_seq)
     assert res.placed.all()
+    assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
+
+
+def test_ba_anchor_keyframes_in_the_tracker(slow_seq):
+    # Slid-out keyframes as fixed anchors of the window BA (ba.anchor_keyframes, off by
+    # default): the tracker keeps them and stays as accurate.
+    seq, frames = slow_seq
+    odo, results, res = _run(seq, frames, ba__anchor_keyframes=4, ba__n_fixed_anchored=1)
+    _assert_finite_results(results)
+    assert len(odo.graph.anchors) == 4
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 

@@ -229,12 +229,25 @@ class BAConfig:
     #: 18-20 % of the path instead of 7.5 %) and moved the real and slow/fast results by
     #: at most 0.02 m (session 5).
     chord_threshold: float = 0.0
+    #: Keyframes that slid out of the window and stay in its BA as fixed poses, with their
+    #: observations of the window's points (DPVO keeps edges to frames behind its
+    #: optimisation window the same way): the scale then rests on more than the two
+    #: oldest window keyframes. Off by default: measured on the development set
+    #: (4 anchors, 1 window keyframe fixed) tartanair 0.145 -> 0.119 m, kitti06 0.043 ->
+    #: 0.036 m, hololens 0.233 -> 0.235 m, synthetic slow/fast unchanged, rotation-heavy
+    #: seeds better on 8 of 10 but the median not (docs/odometry.md), so not yet a default.
+    anchor_keyframes: int = 0
+    #: Window keyframes held fixed besides the anchors when there are any (0, 1 or 2).
+    n_fixed_anchored: int = 1
 
     def validate(self) -> None:
-        _integers(self, "iterations", "n_fixed")
+        _integers(self, "iterations", "n_fixed", "anchor_keyframes", "n_fixed_anchored")
         _positive(self, "iterations", "huber_px", "outlier_px")
         _non_negative(self, "chord_threshold")
         _check(self.n_fixed in (1, 2), "ba.n_fixed", "1 or 2", self.n_fixed)
+        _non_negative(self, "anchor_keyframes")
+        _check(self.n_fixed_anchored in (0, 1, 2), "ba.n_fixed_anchored", "0, 1 or 2",
+               self.n_fixed_anchored)
 
 
 def merge_overrides(obj: Any, overrides: Mapping[str, Any], sections: Mapping[str, type],

@@ -91,8 +91,14 @@ class PointFrameGraph:
     """Sliding-window keyframes and anchored inverse-depth points (see the module doc)."""
 
     def __init__(self, intrinsics, *, window: int = 10, parallax_px: float = 30.0,
-                 max_skipped: int = 3, min_tracked_ratio: float = 0.0):
+                 max_skipped: int = 3, min_tracked_ratio: float = 0.0,
+                 anchor_keyframes: int = 0):
         self.K = np.asarray(intrinsics, dtype=np.float64).reshape(4)
+        #: How many slid-out keyframes stay in the BA as fixed anchors (see :meth:`_evict`).
+        self.anchor_keyframes = int(anchor_keyframes)
+        #: Slid-out keyframes kept (oldest first) with their observations; their poses are
+        #: the history's (loop corrections move them there).
+        self.anchors: Dict[int, Keyframe] = {}
         self.window = _core.KeyframeWindow(window, parallax_px, max_skipped,
                                            min_tracked_ratio)
         self.keyframes: Dict[int, Keyframe] = {}
@@ -300,6 +306,10 @@ class PointFrameGraph:
             self._notify_evict(kf)
         self.history[frame].in_window = False
         self.history[frame].T_cw = kf.T_cw.copy()
+        if self.anchor_keyframes > 0:
+            self.anchors[frame] = kf
+            while len(self.anchors) > self.anchor_keyframes:
+                del self.anchors[next(iter(self.anchors))]
         n = self._n
         frames = self.window_frames
         referenced = np.zeros(n, bool)
@@ -358,6 +368,8 @@ class PointFrameGraph:
                 self._retired_xyz.append(X[ok])
                 self._retired_rgb.append(self.colour[gone[ok]].copy())
             self._release(gone)
+            for a in self.anchors.values():        # released slots get reused
+                a.slots[np.isin(a.slots, gone)] = -1
         self._world_dirty = True
 
     # --- point creation -------------------------------------------------------------------
@@ -509,23 +521,31 @@ class PointFrameGraph:
         second = older[int(np.argmax(d))]
         return [frames[0], second] + [f for f in frames[1:] if f != second]
 
-    def _problem(self, frames: Optional[List[int]] = None):
+    def _problem(self, frames: Optional[List[int]] = None, anchors: bool = False):
+        """The window problem over ``frames`` (BA order), preceded by the anchors that
+        observe one of its points when ``anchors`` is set (``dict['n_anchors']``)."""
         frames = self.window_frames if frames is None else frames
-        fidx = {f: i for i, f in enumerate(frames)}
         n = self._n
         hp = self.has_point
         host_in = np.zeros(n, bool)
         host_in[hp] = np.isin(self.host[:n][hp], frames)
         use = hp & host_in
-        e_pt, e_fr, e_uv, e_w, e_kf, e_obs = [], [], [], [], [], []
-        for f in frames:
-            kf = self.keyframes[f]
+        per_frame = []
+        for f in (list(self.anchors) if anchors else []) + list(frames):
+            kf = self.keyframes[f] if f in self.keyframes else self.anchors[f]
             s = kf.slots
             v = s >= 0
             v[v] &= use[s[v]]
             v[v] &= self.host[s[v]] != f
             j = np.nonzero(v)[0]
-            e_pt.append(s[j])
+            if f in self.keyframes or len(j):
+                per_frame.append((f, kf, j))
+        frames = [f for f, _, _ in per_frame]
+        n_anchors = sum(1 for f in frames if f not in self.keyframes)
+        fidx = {f: i for i, f in enumerate(frames)}
+        e_pt, e_fr, e_uv, e_w, e_kf, e_obs = [], [], [], [], [], []
+        for f, kf, j in per_frame:
+            e_pt.append(kf.slots[j])
             e_fr.append(np.full(len(j), fidx[f], np.int64))
             e_uv.append(kf.uv[j])
             e_w.append(kf.weights[j])
@@ -540,13 +560,15 @@ class PointFrameGraph:
         pidx = np.full(n, -1, np.int64)
         pidx[pts] = np.arange(len(pts))
         return dict(frames=frames, fidx=fidx, pts=pts, e_pt=pidx[e_pt], e_slot=e_pt,
-                    e_fr=e_fr, e_uv=e_uv, e_w=e_w, e_kf=e_kf, e_obs=e_obs)
+                    e_fr=e_fr, e_uv=e_uv, e_w=e_w, e_kf=e_kf, e_obs=e_obs,
+                    n_anchors=n_anchors)
 
     def bundle_adjust(self, *, iterations: int = 6, huber_px: float = 1.5, n_fixed: int = 2,
                       outlier_px: float = 3.0, fixed_scale: bool = True,
                       min_parallax_deg: Optional[float] = 1.0,
                       immature_weight: float = 1.0,
-                      depth_sigma: float = 0.0, chord_threshold: float = 0.0) -> BAReport:
+                      depth_sigma: float = 0.0, chord_threshold: float = 0.0,
+                      n_fixed_anchored: int = 1) -> BAReport:
         """Window BA (Rust); writes back poses and inverse depths, prunes outliers.
 
         ``depth_sigma``: relative standard deviation of a depth input; points created from
@@ -557,13 +579,14 @@ class PointFrameGraph:
         from .solvers import bundle_adjust
 
         nfix_req = n_fixed if fixed_scale else 1
-        prob = self._problem(self._gauge_order(nfix_req))
+        prob = self._problem(self._gauge_order(nfix_req), anchors=fixed_scale)
         if prob is None:
             return BAReport(False, "no_edges", message="no point has an edge in the window")
         frames = prob["frames"]
-        nfix = min(n_fixed if fixed_scale else 1, len(frames) - 1)
-        nfix = max(1, nfix)
-        poses = np.array([to_pose7(self.keyframes[f].T_cw) for f in frames])
+        na = prob["n_anchors"]
+        nfix = n_fixed_anchored if na else (n_fixed if fixed_scale else 1)
+        nfix = na + max(1 if na == 0 else 0, min(nfix, len(frames) - na - 1))
+        poses = np.array([to_pose7(self._pose_of(f)) for f in frames])
         pts = prob["pts"]
         srt = np.argsort(np.asarray(frames, np.int64))
         sorted_frames = np.asarray(frames, np.int64)[srt]
@@ -594,7 +617,7 @@ class PointFrameGraph:
                 not np.all(np.isfinite(res.inverse_depth)) or not np.isfinite(res.final_cost):
             return BAReport(False, res.status, len(prob["e_pt"]), len(pts), res.iterations,
                             res.initial_cost, res.final_cost, message="BA diverged")
-        for i, f in enumerate(frames):
+        for i, f in enumerate(frames[na:], start=na):
             self.set_pose(f, from_pose7(res.poses_cw[i]))
         self.inv_depth[pts] = res.inverse_depth
         self._world_dirty = True
@@ -607,7 +630,7 @@ class PointFrameGraph:
         if removed_edges:
             for f in np.unique(prob["e_kf"][bad_edge]).tolist():
                 sel = bad_edge & (prob["e_kf"] == f)
-                kf = self.keyframes[f]
+                kf = self.keyframes[f] if f in self.keyframes else self.anchors[f]
                 kf.slots[prob["e_obs"][sel]] = -1
             np.add.at(self.bad, prob["e_slot"][bad_edge], 1)
         edges_left = np.bincount(prob["e_pt"][~bad_edge], minlength=len(pts))
@@ -655,7 +678,9 @@ class PointFrameGraph:
     # --- gauge ------------------------------------------------------------------------------
     def rescale(self, scale: float, about: Optional[np.ndarray] = None) -> None:
         """Scales the map (window poses and points) by ``scale`` about the camera centre
-        of ``about`` (a T_cw; default the oldest window keyframe)."""
+        of ``about`` (a T_cw; default the oldest window keyframe). The anchors are dropped:
+        their poses keep the old scale."""
+        self.anchors.clear()
         frames = self.window_frames
         if not frames:
             return
@@ -710,6 +735,7 @@ class PointFrameGraph:
         for f in list(self.keyframes):
             self.history[f].in_window = False
         self.keyframes.clear()
+        self.anchors.clear()
         self.window.reset()
         self._n = 0
         self._free.clear()

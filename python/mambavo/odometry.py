@@ -223,7 +223,8 @@ class Odometry:
         kc = self.config.keyframe
         self.graph = PointFrameGraph(self.K, window=kc.window, parallax_px=kc.parallax_px,
                                      max_skipped=kc.max_skipped,
-                                     min_tracked_ratio=kc.min_tracked_ratio)
+                                     min_tracked_ratio=kc.min_tracked_ratio,
+                                     anchor_keyframes=self.config.ba.anchor_keyframes)
         if self.config.loop_closure:
             from .loop import CovisibilityIndex, LoopCloser
 
@@ -1101,7 +1102,8 @@ class Odometry:
                            min_parallax_deg=mc.min_parallax_deg,
                            immature_weight=mc.immature_weight,
                            depth_sigma=mc.depth_sigma,
-                           chord_threshold=bc.chord_threshold)
+                           chord_threshold=bc.chord_threshold,
+                           n_fixed_anchored=bc.n_fixed_anchored)
             g.points_from_depth(rec.index, mc.min_depth, mc.max_depth)
             if bc.refine_before_triangulation:
                 # Refine the new keyframe's pose with the window first, so that the new
