@@ -48,6 +48,7 @@ from mambavo.vo_geometry import from_pose7, invert, project, to_pose7
 
 MOTIONS = ["slow", "fast", "rotation"]
 BORDER = 8
+AGES = (1, 5, 12, 20)   # track ages (frames since detection) of the drift columns
 
 
 def synthetic(seed: int, motion: str, rates=None):
@@ -94,7 +95,9 @@ def klt_error(seq, frames) -> Dict:
     kx = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
     matcher = make_matcher(Config.from_preset("default").frontend)
     world: Dict[int, np.ndarray] = {}
+    born: Dict[int, int] = {}
     errors: List[np.ndarray] = []
+    ages: List[np.ndarray] = []
     for j, f in enumerate(frames):
         # The tracker's conversion (Odometry converts RGB input the same way).
         gray = f.image if f.image.ndim == 2 else cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY)
@@ -110,6 +113,7 @@ def klt_error(seq, frames) -> Dict:
                 X = np.array([world[i] for i in obs.ids[known].tolist()])
                 uv_gt, vis = _visible(f, K, T_cw[j], X, gray.shape)
                 errors.append((obs.uv[known] - uv_gt)[vis])
+                ages.append(j - np.array([born[i] for i in obs.ids[known].tolist()])[vis])
         if j % 3 == 0:
             new = matcher.make_keyframe()
             z, smooth = _depth_at(f.depth, new.uv)
@@ -117,14 +121,18 @@ def klt_error(seq, frames) -> Dict:
             for i, x, s in zip(new.ids.tolist(), Xw, smooth):
                 if s:
                     world[i] = x
+                    born[i] = j
     e = np.concatenate(errors) if errors else np.zeros((0, 2))
+    age = np.concatenate(ages) if ages else np.zeros(0, int)
     norm = np.linalg.norm(e, axis=1)
+    # Chained frame-to-frame tracking drifts: the error grows with the track's age.
+    by_age = {int(a): float(np.median(norm[age == a])) for a in AGES if np.any(age == a)}
     # The errors are heavy-tailed (a few slipped tracks): σ from the median norm too
     # (for a 2-D Gaussian, median ‖e‖ = σ √(2 ln 2)).
     return {"observations": int(len(e)), "sigma_px": float(np.sqrt(np.mean(e ** 2))),
             "median_px": float(np.median(norm)),
             "robust_sigma_px": float(np.median(norm) / np.sqrt(2 * np.log(2))),
-            "within_1px": float(np.mean(norm < 1.0))}
+            "within_1px": float(np.mean(norm < 1.0)), "median_px_by_age": by_age}
 
 
 def ideal_tracks(seq, frames, per_frame: int, rng: np.random.Generator):
@@ -201,13 +209,16 @@ def main() -> None:
           "tracks with Gaussian noise σ ('σ used': the listed values and KLT's robust σ), "
           "started at the ground truth, first two poses fixed; ATE after Sim(3) alignment. "
           "See the script's docstring.\n")
-    print("| motion | seed | path (m) | KLT RMS (px) | KLT median (px) | KLT robust σ | σ used (px) | "
+    print("| motion | seed | path (m) | KLT RMS (px) | KLT median (px) | KLT robust σ | "
+          "KLT median at age " + " / ".join(str(a) for a in AGES) + " (px) | σ used (px) | "
           "points / frame | visible / frame | mean track | floor ATE (% of path) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for motion in args.motions:
         for seed in args.seeds:
             seq, frames = synthetic(seed, motion, args.rotation_rates)
             klt = klt_error(seq, frames)
+            drift = " / ".join(f"{klt['median_px_by_age'][a]:.2f}"
+                               if a in klt["median_px_by_age"] else "–" for a in AGES)
             path = seq.ground_truth.path_length
             for sigma in sorted(set(args.sigmas) | {round(klt["robust_sigma_px"], 2)}):
                 for n in args.densities:
@@ -215,7 +226,8 @@ def main() -> None:
                     rows.append({"motion": motion, "seed": seed, "path_m": path,
                                  "klt": klt, **f})
                     print(f"| {motion} | {seed} | {path:.3f} | {klt['sigma_px']:.2f} | "
-                          f"{klt['median_px']:.2f} | {klt['robust_sigma_px']:.2f} | {sigma:g} | {n} | "
+                          f"{klt['median_px']:.2f} | {klt['robust_sigma_px']:.2f} | "
+                          f"{drift} | {sigma:g} | {n} | "
                           f"{f['visible_per_frame']:.0f} | {f['mean_track_length']:.1f} | "
                           f"{f['ate_percent']:.2f} |", flush=True)
     if args.json:

@@ -17,6 +17,7 @@ from mambavo.eval import ate
 from mambavo.frontends import Matcher, make_matcher
 from mambavo.graph import read_ply, write_ply
 from mambavo.odometry import STATUSES, Odometry
+from mambavo.vo_geometry import from_pose7, invert
 
 # --- shared sequences (rendered once per module) ------------------------------------------
 
@@ -213,6 +214,19 @@ def test_slow_motion_ate_within_1_percent(slow_seq):
     res, rel = _accuracy(*slow_seq)
     assert res.placed.all()
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
+    # The monocular bootstrap is reported: the two-view motion the map started from, with
+    # a unit baseline, close to the true relative motion of that pair.
+    (boot,) = res.stats["bootstraps"]
+    assert 0 <= boot["reference"] < boot["frame"] < 90
+    assert boot["parallax_deg"] >= 0.5 * Config().init.min_parallax_deg  # planar case: 0.5x
+    T = from_pose7(np.asarray(boot["pose_21"]))
+    M = slow_seq[0].ground_truth.matrices
+    G = invert(M[boot["frame"]]) @ M[boot["reference"]]
+    assert abs(np.linalg.norm(T[:3, 3]) - 1) < 1e-9
+    cos_r = (np.trace(T[:3, :3] @ G[:3, :3].T) - 1) / 2
+    assert np.degrees(np.arccos(min(1.0, cos_r))) < 0.5
+    cos_t = T[:3, 3] @ G[:3, 3] / np.linalg.norm(G[:3, 3])
+    assert np.degrees(np.arccos(min(1.0, cos_t))) < 10
 
 
 def test_fast_motion_ate_within_1_percent(fast_seq):

@@ -78,7 +78,10 @@ class OdometryResult:
     ``trajectory`` holds every accepted frame in input order (``T_wc``); a frame that
     could not be placed gets a pose interpolated between its placed neighbours and is
     listed in ``not_placed`` (``placed[i]`` False). ``rejected`` lists inputs refused by
-    validation (bad timestamps), which have no place in a trajectory.
+    validation (bad timestamps), which have no place in a trajectory. ``stats``: counters
+    (keyframes, BA runs and failures, re-initialisations, ...), the solver backend and, per
+    monocular bootstrap, ``bootstraps`` entries ``{reference, frame, parallax_deg,
+    pose_21}`` (the two-view motion the map started from, ``[t q]`` with ``|t| = 1``).
     """
 
     trajectory: Trajectory
@@ -557,7 +560,7 @@ class Odometry:
         xyz, rgb = self.point_cloud()
         traj = Trajectory(T_wc if n else np.eye(4)[None], ts if n else np.zeros(1),
                           name="mambavo")
-        stats = dict(self._stats)
+        stats = {k: (list(v) if isinstance(v, list) else v) for k, v in self._stats.items()}
         stats.update(frames=n, placed=int(placed.sum()), points=len(xyz),
                      keyframes=len(kf_idx))
         return OdometryResult(
@@ -877,6 +880,10 @@ class Odometry:
         for p, _ in inter:
             p.kind, p.obs = "keyframe", None
         self._stats["keyframes"] += 2 + len(inter)
+        # The two-view motion each map started from (unit baseline; for diagnostics).
+        self._stats.setdefault("bootstraps", []).append(dict(
+            reference=int(ref_rec.index), frame=int(rec.index),
+            parallax_deg=float(tv.parallax_deg), pose_21=to_pose7(tv.T_21).tolist()))
         self._state = TRACKING
         status = RECOVERED if self._recovering else TRACKING
         self._recovering = False
