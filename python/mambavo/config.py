@@ -79,6 +79,16 @@ class FrontendConfig:
     normalise: bool = True
     #: KLT: refine each track against the keyframe image it was detected in (no drift).
     anchor_refine: bool = False
+    #: KLT anchor refinement: ``"none"`` (translational Lucas-Kanade between the two
+    #: images; a track whose refinement disagrees with the chained estimate by more than
+    #: ``fb_threshold`` is dropped) or ``"affine"`` (the anchor patch is first warped by the
+    #: local affine motion of the track's ``anchor_neighbours`` nearest tracks and both
+    #: patches are normalised to a common mean and contrast; where the refinement disagrees
+    #: by more than ``anchor_tolerance_px`` the chained estimate is kept). See
+    #: docs/odometry.md, known limitations, for what each does to the accuracy.
+    anchor_warp: str = "none"
+    anchor_neighbours: int = 8
+    anchor_tolerance_px: float = 1.5
     #: Lowe's ratio test of descriptor matching (ORB, SIFT).
     ratio: float = 0.8
     #: Border (pixels) inside which features are not kept.
@@ -98,6 +108,12 @@ class FrontendConfig:
         _check(self.name in FRONTENDS, "frontend.name", f"one of {FRONTENDS}", self.name)
         _integers(self, "max_features", "min_distance", "win_size", "pyramid_levels", "border")
         _positive(self, "max_features", "min_distance", "quality", "win_size", "fb_threshold")
+        _integers(self, "anchor_neighbours")
+        _positive(self, "anchor_tolerance_px")
+        _check(self.anchor_warp in ("none", "affine"), "frontend.anchor_warp",
+               "'none' or 'affine'", self.anchor_warp)
+        _check(self.anchor_neighbours >= 3, "frontend.anchor_neighbours", "an integer >= 3",
+               self.anchor_neighbours)
         _non_negative(self, "pyramid_levels", "border")
         _check(self.win_size % 2 == 1 and self.win_size >= 5, "frontend.win_size",
                "an odd integer >= 5", self.win_size)
