@@ -81,6 +81,7 @@ def test_presets_and_overrides():
     dict(bogus=1), dict(keyframe__bogus=1), dict(nosection__x=1), dict(keyframe={"window": 1}),
     dict(frontend__win_size=8), dict(tracking__min_inliers=2), dict(ba__chord_threshold=-0.1),
     dict(ba__anchor_keyframes=-1), dict(ba__n_fixed_anchored=3), dict(ba__anchor_keyframes=1.5),
+    dict(init__rotation_ratio=-1.0), dict(init__rotation_refusals=1.5),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
@@ -232,6 +233,28 @@ def test_slow_motion_ate_within_1_percent(slow_seq):
 def test_fast_motion_ate_within_1_percent(fast_seq):
     res, rel = _accuracy(*fast_seq)
     assert res.placed.all()
+    assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
+
+
+def test_bootstrap_rotation_check_refuses_a_wrong_two_view_motion():
+    # init.rotation_ratio (off by default). Measured on this sequence with the affine KLT
+    # anchor refinement: without the check the bootstrap takes frames 0 -> 6, a motion whose
+    # rotation is 4.1 deg off (it claims 4.2 deg of parallax), and the run ends at 9.6 % of
+    # the path; the check refuses it until a pair that does measure parallax.
+    seq = make_sequence(seed=1, num_frames=90, width=320, height=240, motion="slow",
+                        scene="boxes", noise=1.0)
+    frames = [seq[i] for i in range(len(seq))]
+    odo, results, res = _run(seq, frames, frontend__anchor_refine=True,
+                             frontend__anchor_warp="affine", init__rotation_ratio=4.0)
+    _assert_finite_results(results)
+    assert res.stats["rotation_refusals"] > 0
+    (boot,) = res.stats["bootstraps"]
+    M = seq.ground_truth.matrices
+    G = invert(M[boot["frame"]]) @ M[boot["reference"]]
+    R = from_pose7(np.asarray(boot["pose_21"]))[:3, :3]
+    assert np.degrees(np.arccos(min(1.0, (np.trace(R @ G[:3, :3].T) - 1) / 2))) < 1.0
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 

@@ -327,3 +327,43 @@ def test_core_layer_stays_strict():
         _core._pnp_ransac(WORLD.tolist(), PIX, K, 4.0, 0.99, 100, 0, None, 0, True)
     with pytest.raises(ValueError, match="contiguous"):
         _core._relative_pose(PIX, np.repeat(PIX, 2, axis=0)[::2], K, None, 2.0, 0.99, 100, 0, None, 0, True, 0.45, 1.0, 0.5, 50, None)
+
+
+def test_rotation_flows_separate_rotation_from_parallax():
+    # The monocular bootstrap's rotation check (init.rotation_ratio): what image motion is
+    # left after compensating the best rotation-only fit, and after compensating a given
+    # two-view rotation.
+    from mambavo.vo_geometry import project, rotation_flows
+
+    K = np.array([228.5, 228.5, 159.5, 119.5])
+    rng = np.random.default_rng(3)
+    X = np.c_[rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(3, 6, 200)]
+    uv1, _ = project(np.eye(4), X, K)
+
+    def rot_y(deg):
+        a = np.radians(deg)
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    T = np.eye(4)
+    T[:3, :3] = rot_y(10.0)
+    uv2, _ = project(T, X, K)
+    # A pure rotation: both residuals vanish with the true rotation ...
+    r, e = rotation_flows(uv1, uv2, T[:3, :3], K)
+    assert r < 1e-9 and e < 1e-9
+    # ... and a rotation 3 degrees off leaves ~ f * 3 deg = 12 px.
+    r, e = rotation_flows(uv1, uv2, rot_y(13.0), K)
+    assert r < 1e-9 and 10.0 < e < 14.0
+    # A real baseline: 0.3 m sideways at 3-6 m. The true rotation leaves the whole parallax
+    # (f b / z: 11-23 px); a rotation-only fit absorbs most of it (the rotation-translation
+    # coupling of a shallow scene) and leaves ~3 px. So a right motion over a shallow
+    # scene trips the bootstrap check too: why it is capped (init.rotation_refusals) and
+    # off by default.
+    T[:3, 3] = [0.3, 0.0, 0.0]
+    uv2, _ = project(T, X, K)
+    r, e = rotation_flows(uv1, uv2, T[:3, :3], K)
+    assert 2.0 < r < 5.0 and 11.0 < e < 23.0
+    # Forward motion cannot be absorbed by a rotation: both see the radial flow.
+    T[:3, 3] = [0.0, 0.0, 0.3]
+    uv2, _ = project(T, X, K)
+    r, e = rotation_flows(uv1, uv2, T[:3, :3], K)
+    assert r > 0.5 * e > 1.0

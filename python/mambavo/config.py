@@ -142,11 +142,23 @@ class InitConfig:
     max_frames: int = 40
     #: Common tracks below which the reference frame is replaced.
     min_tracks: int = 60
+    #: A two-view motion is refused while its own rotation leaves more image motion than
+    #: ``rotation_ratio`` x that of the best rotation-only fit + ``rotation_slack_px``: its
+    #: translation then stands in for rotation (small baselines; measured on synthetic
+    #: bootstraps: wrong motions at 8-12x, right ones at 0.9-4x), for at most
+    #: ``rotation_refusals`` frames per reference. 0 (default) turns the check off: on the
+    #: default KLT it was neutral to mixed (docs/odometry.md, known limitations); with
+    #: ``frontend.anchor_warp='affine'`` it removes that option's slow-seed failure.
+    rotation_ratio: float = 0.0
+    rotation_slack_px: float = 2.0
+    rotation_refusals: int = 10
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
+        _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals")
+        _integers(self, "rotation_refusals")
 
 
 @dataclass

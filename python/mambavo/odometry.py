@@ -17,6 +17,8 @@ motion). No output is ever NaN; frames that could not be placed are reported.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import warnings
 from dataclasses import dataclass
@@ -31,8 +33,8 @@ from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
 from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert, orthonormalise,
-                          sampson_distance, solve_pnp, solve_two_view, solver_backend,
-                          to_pose7, triangulate_linear)
+                          rotation_flows, sampson_distance, solve_pnp, solve_two_view,
+                          solver_backend, to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
 
 __all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
@@ -747,6 +749,20 @@ class Odometry:
                             min_triangulated=ic.min_triangulated,
                             max_reprojection_px=2 * ic.threshold_px,
                             seed=self.config.seed)
+        if tv.ok and ic.rotation_ratio > 0:
+            flow_rot, flow_e = rotation_flows(ref_obs.uv[j[common]][tv.inliers],
+                                               obs.uv[common][tv.inliers], tv.T_21[:3, :3],
+                                               self.K)
+            refused = ref.get("rotation_refusals", 0)
+            if flow_e > ic.rotation_ratio * flow_rot + ic.rotation_slack_px and \
+                    refused < ic.rotation_refusals:
+                # A rotation alone explains the pair better than the two-view motion's own
+                # rotation: its translation is standing in for rotation (the small-baseline
+                # rotation-translation ambiguity), not measuring parallax. Wait, but not
+                # for ever: a camera that keeps turning on the spot gives no better pair.
+                ref["rotation_refusals"] = refused + 1
+                self._stats["rotation_refusals"] = self._stats.get("rotation_refusals", 0) + 1
+                tv = dataclasses.replace(tv, ok=False)
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)

@@ -11,7 +11,7 @@ with the same inputs and outputs is used (`solver_backend()` says which). Conven
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -20,7 +20,7 @@ from .eval.transforms import matrices_to_poses, poses_to_matrices
 __all__ = [
     "to_pose7", "from_pose7", "invert", "project", "bearings", "triangulate_linear",
     "solve_pnp", "solve_two_view", "PnPOutcome", "TwoViewOutcome", "solver_backend",
-    "interpolate_pose", "sampson_distance",
+    "interpolate_pose", "sampson_distance", "rotation_flows",
 ]
 
 
@@ -146,6 +146,31 @@ def sampson_distance(uv1: np.ndarray, uv2: np.ndarray, T_21: np.ndarray, K: np.n
 
 
 # --- solvers ----------------------------------------------------------------------------
+def rotation_flows(uv1: np.ndarray, uv2: np.ndarray, R_21: np.ndarray, K
+                    ) -> Tuple[float, float]:
+    """Median image motion (px) of the pair ``uv1`` -> ``uv2`` left after compensating
+    (a) the best rotation-only fit (least squares on the bearings), (b) the rotation ``R_21``
+    (x2 = R x1 + t) of a two-view motion. (b) much larger than (a) means the motion's
+    translation stands in for rotation: the small-baseline rotation-translation ambiguity
+    (used by the monocular bootstrap, ``init.rotation_ratio``)."""
+    fx, fy, cx, cy = (float(v) for v in K)
+    b1 = np.c_[(uv1[:, 0] - cx) / fx, (uv1[:, 1] - cy) / fy, np.ones(len(uv1))]
+    b2 = np.c_[(uv2[:, 0] - cx) / fx, (uv2[:, 1] - cy) / fy, np.ones(len(uv2))]
+    n1 = b1 / np.linalg.norm(b1, axis=1, keepdims=True)
+    n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(n2.T @ n1)
+    R_rot = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+    def residual(R):
+        p = b1 @ R.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.c_[fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy]
+        e = np.linalg.norm(uv - uv2, axis=1)
+        return float(np.median(np.where(np.isfinite(e), e, np.inf)))
+
+    return residual(R_rot), residual(np.asarray(R_21, np.float64))
+
+
 def _rust_solvers():
     """`mambavo.solvers` when it and the built extension have PnP and two-view, else None
     (the Python API may be installed before the extension is rebuilt)."""
