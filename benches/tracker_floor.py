@@ -31,7 +31,8 @@ import numpy as np
 
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import ate
-from mambavo.eval.transforms import umeyama
+from mambavo.eval.trajectory import Trajectory
+from mambavo.eval.transforms import rotation_angle
 from mambavo.odometry import Odometry
 from mambavo.vo_geometry import from_pose7, invert
 
@@ -39,17 +40,16 @@ MOTIONS = ["slow", "fast", "rotation"]
 FR360 = (0.21, 0.73, 0.3)
 
 
-def _keyframe_ate(graph, T_wc_gt: np.ndarray, path: float) -> float:
+def _keyframe_ate(graph, ground_truth: Trajectory) -> float:
+    """ATE (Sim(3), % of the whole path) of the window keyframes."""
     frames = graph.window_frames
-    est = np.array([invert(graph.keyframes[f].T_cw)[:3, 3] for f in frames])
-    gt = T_wc_gt[frames, :3, 3]
-    R, t, s = umeyama(est, gt, with_scale=True)
-    aligned = s * est @ R.T + t
-    return 100.0 * float(np.sqrt(np.mean(np.sum((aligned - gt) ** 2, axis=1)))) / path
+    est = Trajectory(np.array([invert(graph.keyframes[f].T_cw) for f in frames]),
+                     ground_truth.timestamps[frames])
+    return 100.0 * ate(ground_truth, est, align="sim3").rmse / ground_truth.path_length
 
 
 def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return float(np.degrees(rotation_angle(R)))
 
 
 def _bootstrap_errors(stats: Dict, T_wc_gt: np.ndarray) -> List[Dict]:
@@ -93,7 +93,7 @@ def data_floor(odo: Odometry, seq, iterations: int = 200) -> float:
         done += 50
         if not rep.ok or rep.status == "converged":
             break
-    return _keyframe_ate(g, T_wc, seq.ground_truth.path_length)
+    return _keyframe_ate(g, seq.ground_truth)
 
 
 def run(seed: int, motion: str, rates, overrides: Dict) -> Dict:
@@ -110,7 +110,7 @@ def run(seed: int, motion: str, rates, overrides: Dict) -> Dict:
            "ate_percent": 100.0 * ate(seq.ground_truth, res.trajectory, align="sim3").rmse / path,
            "keyframes_in_window": len(odo.graph.window_frames),
            "bootstraps": _bootstrap_errors(res.stats, seq.ground_truth.matrices)}
-    row["keyframe_ate_percent"] = _keyframe_ate(odo.graph, seq.ground_truth.matrices, path)
+    row["keyframe_ate_percent"] = _keyframe_ate(odo.graph, seq.ground_truth)
     row["floor_keyframe_ate_percent"] = data_floor(odo, seq)
     return row
 

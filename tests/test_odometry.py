@@ -14,6 +14,7 @@ from mambavo.config import Config, PRESETS
 from mambavo.data import Camera
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import ate
+from mambavo.eval.transforms import rotation_angle
 from mambavo.frontends import Matcher, make_matcher
 from mambavo.graph import read_ply, write_ply
 from mambavo.odometry import STATUSES, Odometry
@@ -224,8 +225,7 @@ def test_slow_motion_ate_within_1_percent(slow_seq):
     M = slow_seq[0].ground_truth.matrices
     G = invert(M[boot["frame"]]) @ M[boot["reference"]]
     assert abs(np.linalg.norm(T[:3, 3]) - 1) < 1e-9
-    cos_r = (np.trace(T[:3, :3] @ G[:3, :3].T) - 1) / 2
-    assert np.degrees(np.arccos(min(1.0, cos_r))) < 0.5
+    assert np.degrees(rotation_angle(T[:3, :3] @ G[:3, :3].T)) < 0.5
     cos_t = T[:3, 3] @ G[:3, 3] / np.linalg.norm(G[:3, 3])
     assert np.degrees(np.arccos(min(1.0, cos_t))) < 10
 
@@ -252,7 +252,7 @@ def test_bootstrap_rotation_check_refuses_a_wrong_two_view_motion():
     M = seq.ground_truth.matrices
     G = invert(M[boot["frame"]]) @ M[boot["reference"]]
     R = from_pose7(np.asarray(boot["pose_21"]))[:3, :3]
-    assert np.degrees(np.arccos(min(1.0, (np.trace(R @ G[:3, :3].T) - 1) / 2))) < 1.0
+    assert np.degrees(rotation_angle(R @ G[:3, :3].T)) < 1.0
     assert res.placed.all()
     rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"

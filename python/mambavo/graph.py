@@ -239,6 +239,9 @@ class PointFrameGraph:
             out[p] = Xh @ T_wh[:3, :3].T + T_wh[:3, 3]
         return out
 
+    def _keyframe_or_anchor(self, frame: int) -> Keyframe:
+        return self.keyframes[frame] if frame in self.keyframes else self.anchors[frame]
+
     def _pose_of(self, frame: int) -> np.ndarray:
         kf = self.keyframes.get(frame)
         return kf.T_cw if kf is not None else self.history[frame].T_cw
@@ -532,7 +535,7 @@ class PointFrameGraph:
         use = hp & host_in
         per_frame = []
         for f in (list(self.anchors) if anchors else []) + list(frames):
-            kf = self.keyframes[f] if f in self.keyframes else self.anchors[f]
+            kf = self._keyframe_or_anchor(f)
             s = kf.slots
             v = s >= 0
             v[v] &= use[s[v]]
@@ -630,7 +633,7 @@ class PointFrameGraph:
         if removed_edges:
             for f in np.unique(prob["e_kf"][bad_edge]).tolist():
                 sel = bad_edge & (prob["e_kf"] == f)
-                kf = self.keyframes[f] if f in self.keyframes else self.anchors[f]
+                kf = self._keyframe_or_anchor(f)
                 kf.slots[prob["e_obs"][sel]] = -1
             np.add.at(self.bad, prob["e_slot"][bad_edge], 1)
         edges_left = np.bincount(prob["e_pt"][~bad_edge], minlength=len(pts))

@@ -17,11 +17,9 @@ motion). No output is ever NaN; frames that could not be placed are reported.
 
 from __future__ import annotations
 
-import dataclasses
-
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -762,7 +760,7 @@ class Odometry:
                 # for ever: a camera that keeps turning on the spot gives no better pair.
                 ref["rotation_refusals"] = refused + 1
                 self._stats["rotation_refusals"] = self._stats.get("rotation_refusals", 0) + 1
-                tv = dataclasses.replace(tv, ok=False)
+                tv = replace(tv, ok=False)
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)

@@ -153,19 +153,17 @@ def rotation_flows(uv1: np.ndarray, uv2: np.ndarray, R_21: np.ndarray, K
     (x2 = R x1 + t) of a two-view motion. (b) much larger than (a) means the motion's
     translation stands in for rotation: the small-baseline rotation-translation ambiguity
     (used by the monocular bootstrap, ``init.rotation_ratio``)."""
-    fx, fy, cx, cy = (float(v) for v in K)
-    b1 = np.c_[(uv1[:, 0] - cx) / fx, (uv1[:, 1] - cy) / fy, np.ones(len(uv1))]
-    b2 = np.c_[(uv2[:, 0] - cx) / fx, (uv2[:, 1] - cy) / fy, np.ones(len(uv2))]
+    K = np.asarray(K, np.float64)
+    b1, b2 = bearings(uv1, K), bearings(uv2, K)
     n1 = b1 / np.linalg.norm(b1, axis=1, keepdims=True)
     n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(n2.T @ n1)
     R_rot = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
 
     def residual(R):
-        p = b1 @ R.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.c_[fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy]
-        e = np.linalg.norm(uv - uv2, axis=1)
+        T = np.eye(4)
+        T[:3, :3] = R
+        e = np.linalg.norm(project(T, b1, K)[0] - uv2, axis=1)
         return float(np.median(np.where(np.isfinite(e), e, np.inf)))
 
     return residual(R_rot), residual(np.asarray(R_21, np.float64))

@@ -242,33 +242,31 @@ class KLTMatcher:
             ok[sel[~good]] = False
         return out, ok
 
-    def _local_affines(self, idx: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        """(len(idx), 2, 2) linear part of the anchor-to-current motion around each track:
-        least squares over its nearest tracks of the same anchor (identity where there are
-        too few or the fit is degenerate)."""
-        A = np.tile(np.eye(2), (len(idx), 1, 1))
-        for a in np.unique(self._anchor[idx]).tolist():
-            loc = np.nonzero(self._anchor[idx] == a)[0]
-            if len(loc) < 6:
-                continue
-            src = self._anchor_uv[idx[loc]].astype(np.float64)
-            dst = uv[idx[loc]].astype(np.float64)
-            k = min(self.cfg.anchor_neighbours, len(loc))
-            d2 = ((src[:, None, :] - src[None, :, :]) ** 2).sum(-1)
-            nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
-            X = np.concatenate([src[nn] - src[:, None, :], np.ones((len(loc), k, 1))], -1)
-            Y = dst[nn] - dst[:, None, :]
-            sol = np.linalg.solve(np.einsum("nki,nkj->nij", X, X) + 1e-6 * np.eye(3),
-                                  np.einsum("nki,nkj->nij", X, Y))
-            Ai = np.transpose(sol[:, :2, :], (0, 2, 1))
-            det = np.linalg.det(Ai)
-            fine = np.all(np.isfinite(Ai), axis=(1, 2)) & (det > 0.25) & (det < 4.0)
-            A[loc[fine]] = Ai[fine]
+    def _local_affines(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """(N, 2, 2) linear part of the anchor-to-current motion around each of one anchor
+        image's tracks (``src`` anchor pixels, ``dst`` chained estimates): least squares
+        over its nearest tracks (identity where there are too few or the fit is
+        degenerate)."""
+        A = np.tile(np.eye(2), (len(src), 1, 1))
+        if len(src) < 6:
+            return A
+        src, dst = src.astype(np.float64), dst.astype(np.float64)
+        k = min(self.cfg.anchor_neighbours, len(src))
+        d2 = ((src[:, None, :] - src[None, :, :]) ** 2).sum(-1)
+        nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        X = np.concatenate([src[nn] - src[:, None, :], np.ones((len(src), k, 1))], -1)
+        Y = dst[nn] - dst[:, None, :]
+        sol = np.linalg.solve(np.einsum("nki,nkj->nij", X, X) + 1e-6 * np.eye(3),
+                              np.einsum("nki,nkj->nij", X, Y))
+        Ai = np.transpose(sol[:, :2, :], (0, 2, 1))
+        det = np.linalg.det(Ai)
+        fine = np.all(np.isfinite(Ai), axis=(1, 2)) & (det > 0.25) & (det < 4.0)
+        A[fine] = Ai[fine]
         return A
 
     def _refine_affine(self, gray: np.ndarray, uv: np.ndarray, ok: np.ndarray):
         """Lucas-Kanade of each track against its anchor patch warped by the local affine
-        motion (``_local_affines``), on normalised patches.
+        motion of its neighbours (``_local_affines``), on normalised patches.
 
         Per anchor image, the tracks' patches are laid out as tiles of a mosaic: the anchor
         patches warped into the current frame's geometry, and the current image around
@@ -281,7 +279,6 @@ class KLTMatcher:
         idx = np.nonzero(ok)[0]
         if len(idx) == 0:
             return out, ok
-        A = self._local_affines(idx, uv)
         margin = 6                      # search range around the chained estimate (px)
         S = self._win[0] + 2 * margin
         q = np.arange(S, dtype=np.float32) - np.float32((S - 1) / 2)
@@ -294,8 +291,9 @@ class KLTMatcher:
             n = len(loc)
             cols = int(np.ceil(np.sqrt(n)))
             rows = int(np.ceil(n / cols))
-            Ainv = np.linalg.inv(A[loc]).astype(np.float32)
-            anc = self._anchor_uv[idx[loc]].astype(np.float32)
+            anc = self._anchor_uv[idx[loc]]
+            Ainv = np.linalg.inv(self._local_affines(anc, uv[idx[loc]])).astype(np.float32)
+            anc = anc.astype(np.float32)
             c_int = np.rint(uv[idx[loc]]).astype(np.float32)
             tiles = np.zeros((rows * cols, 4, S, S), np.float32)
             tiles[:n, 0] = anc[:, 0, None, None] + Ainv[:, 0, 0, None, None] * qx + \
