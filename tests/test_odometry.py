@@ -270,6 +270,34 @@ def test_ba_anchor_keyframes_in_the_tracker(slow_seq):
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 
+def test_frames_before_a_replaced_reference_are_placed_backwards():
+    # A turning camera (TUM fr1/360's rates) that first sees a wall: the first reference
+    # never gives a decidable pair (the planar ambiguity), is replaced at frame 25 once its
+    # tracks run out, and the map starts from 25 -> 38. The 25 frames before it used to be
+    # left unplaced (measured: 65/90 placed, ATE 7.9 % of the path with them pinned to the
+    # first placed pose); placed backwards from the map they end at 2.9 %.
+    seq = make_sequence(seed=0, num_frames=90, width=320, height=240, motion="rotation",
+                        scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
+    frames = [seq[i] for i in range(len(seq))]
+    odo, results, res = _run(seq, frames, frontend__anchor_refine=True,
+                             frontend__anchor_warp="affine")
+    _assert_finite_results(results)
+    (boot,) = res.stats["bootstraps"]
+    assert boot["reference"] >= 20
+    assert res.placed.all()
+    a = ate(seq.ground_truth, res.trajectory, align="sim3")
+    L = seq.ground_truth.path_length
+    assert a.rmse / L <= 0.04, f"ATE {100 * a.rmse / L:.2f} % of the path"
+    early = a.errors[:boot["reference"]]
+    assert early.max() < 0.2 * L and np.all(np.isfinite(early))
+    # With the backward placement's triangulation parallax set out of reach, the frames
+    # are reported, not placed.
+    _, _, res_off = _run(seq, frames, frontend__anchor_refine=True,
+                         frontend__anchor_warp="affine", init__backward_min_parallax_deg=90.0)
+    assert not res_off.placed[:boot["reference"]].any()
+    assert all("not placed" in r.reason for r in res_off.not_placed)
+
+
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
                           "monocular tracker measured ATE 7.5 % of the path on this sequence "
                           "(84/90 frames placed), 7-26 % on seeds 0-6; a track sees only "

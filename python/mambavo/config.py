@@ -152,12 +152,19 @@ class InitConfig:
     rotation_ratio: float = 0.0
     rotation_slack_px: float = 2.0
     rotation_refusals: int = 10
+    #: Frames that waited before a replaced reference are placed once the new map exists,
+    #: backwards from it, by PnP on points triangulated between them and the views after
+    #: them with at least this parallax (degrees): lower than ``mapping.min_parallax_deg``,
+    #: as these points only bridge the few frames to the map (0.5 deg left a turning
+    #: camera's first 25 frames unplaced on a synthetic sequence).
+    backward_min_parallax_deg: float = 0.2
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
-        _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals")
+        _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",
+                      "backward_min_parallax_deg")
         _integers(self, "rotation_refusals")
 
 

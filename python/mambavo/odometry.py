@@ -30,7 +30,7 @@ from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
-from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert, orthonormalise,
+from .vo_geometry import (TwoViewOutcome, bearings, from_pose7, interpolate_pose, invert, orthonormalise,
                           rotation_flows, sampson_distance, solve_pnp, solve_two_view,
                           solver_backend, to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
@@ -203,6 +203,9 @@ class Odometry:
         self._warned_channels = False
         self._state = INITIALISING
         self._init_ref: Optional[Dict[str, Any]] = None
+        # Frames that waited before the bootstrap's reference, with the keyframe they will
+        # be placed relative to: placed once the window has refined the map around them.
+        self._waiting_before: Optional[Tuple[List[_Frame], int]] = None
         self._lost_count = 0
         self._ba_failures = 0
         self._recovering = False
@@ -520,6 +523,7 @@ class Odometry:
             corr = self._closer.poll()
             if corr is not None:
                 self._apply_loop_correction(corr)
+        self._place_waiting_before()
         n = len(self._frames)
         T_cw = np.zeros((n, 4, 4))
         placed = np.zeros(n, bool)
@@ -655,6 +659,7 @@ class Odometry:
     def _reinitialise(self, index: int) -> None:
         """Tracking is lost: start a new map from the last pose, keep the trajectory."""
         self._stats["reinitialisations"] += 1
+        self._place_waiting_before()
         self._anchor = self._predict(index)
         speed = None
         if len(self._last_placed) >= 2:
@@ -907,11 +912,17 @@ class Odometry:
         # The other frames seen so far: PnP on the new map, relative to the keyframe
         # before them.
         kfs = np.array(sorted(g.keyframes))
+        earlier = []
         for p in ref["pending"]:
             if p.kind != "pending":
                 continue
+            if p.index < ref_rec.index:
+                earlier.append(p)
+                continue
             k = kfs[max(0, np.searchsorted(kfs, p.index) - 1)]
             self._place_pending(p, int(k))
+        if earlier:
+            self._waiting_before = (earlier, int(kfs[0]))
         self._init_ref = None
         T1 = g.keyframes[rec.index].T_cw
         self._mark_placed(rec, T1)
@@ -965,6 +976,111 @@ class Odometry:
         else:
             p.kind = "unplaced"
             p.reason = "not placed: too few map points in view after the bootstrap"
+
+    _BACKWARD_ROUNDS = 3
+
+    def _place_waiting_before(self) -> None:
+        """Places the frames that waited before the bootstrap's reference, just before the
+        window lets go of the keyframes they hang on (on a map the window BA has refined:
+        placed at the bootstrap, a later change of the map's scale would leave them off)."""
+        if self._waiting_before is None:
+            return
+        frames, ref_frame = self._waiting_before
+        self._waiting_before = None
+        if self.graph is None or ref_frame not in self.graph.keyframes:
+            for p in frames:
+                p.kind, p.obs = "unplaced", None
+                p.reason = "not placed: its keyframe left the map before it could be placed"
+            return
+        self._place_backwards(frames, ref_frame)
+
+    def _place_backwards(self, frames: Sequence[_Frame], ref_frame: int) -> None:
+        """Places the frames that waited before the bootstrap's reference (an earlier
+        reference that never gave a usable pair, e.g. a wall seen while turning), going
+        backwards from the new map: each by PnP on the map and on points triangulated
+        between the views placed after it (the keyframes, then the frames placed so far),
+        so that a frame sharing few map points with the bootstrap pair is still placed
+        through the frames in between."""
+        g, tc = self.graph, self.config.tracking
+        known: Dict[int, np.ndarray] = {}        # track id -> world point, off the map
+        placed: List[Tuple[_Frame, np.ndarray, np.ndarray]] = []
+        # Placed views, latest first: a frame before them all meets its widest baseline
+        # first.
+        views = [(kf.T_cw, kf.ids, kf.uv) for _, kf in sorted(g.keyframes.items(),
+                                                               reverse=True)]
+        for a in range(len(views) - 1, 0, -1):
+            self._triangulate_into(known, *views[a], views[:a])
+        for p in sorted(frames, key=lambda f: -f.index):
+            if p.obs is None:
+                p.kind = "unplaced"
+                continue
+            ids, uv = p.obs.ids, p.obs.uv
+            X = g.world_points(g.lookup(ids)).copy()
+            for n, i in enumerate(ids.tolist()):
+                if i in known and not np.all(np.isfinite(X[n])):
+                    X[n] = known[i]
+            has = np.all(np.isfinite(X), axis=1)
+            pnp = solve_pnp(X[has], uv[has], self.K, tc.pnp_threshold_px,
+                            min_inliers=tc.min_inliers, seed=self.config.seed)
+            p.obs = None
+            if not (pnp.ok and pnp.num_inliers >= tc.min_inliers):
+                p.kind = "unplaced"
+                p.reason = "not placed: too few map points in view after the bootstrap"
+                continue
+            T = orthonormalise(pnp.T_cw)
+            p.kind, p.ref = "relative", ref_frame
+            p.T_rel = T @ invert(g.keyframes[ref_frame].T_cw)
+            self._triangulate_into(known, T, ids, uv, views)
+            views.append((T, ids, uv))
+            placed.append((p, ids, uv))
+        # The chain above triangulates each point from two views only, over short
+        # baselines; resection-intersection over every view that sees a point (the
+        # keyframes fixed) takes out most of the scale it drifts by.
+        n_kf = len(views) - len(placed)
+        for _ in range(self._BACKWARD_ROUNDS):
+            if not known or not placed:
+                break
+            ids_k = np.fromiter(known.keys(), np.int64, len(known))
+            X_k = _triangulate_views(ids_k, views, self.K)
+            good = np.all(np.isfinite(X_k), axis=1)
+            known = {int(i): x for i, x in zip(ids_k[good], X_k[good])}
+            for n, (p, ids, uv) in enumerate(placed):
+                X = g.world_points(g.lookup(ids)).copy()
+                k = _index_of(ids_k[good], ids)
+                off = (k >= 0) & ~np.all(np.isfinite(X), axis=1)
+                X[off] = X_k[good][k[off]]
+                has = np.all(np.isfinite(X), axis=1)
+                pnp = solve_pnp(X[has], uv[has], self.K, tc.pnp_threshold_px,
+                                min_inliers=tc.min_inliers, seed=self.config.seed)
+                if pnp.ok and pnp.num_inliers >= tc.min_inliers:
+                    T = orthonormalise(pnp.T_cw)
+                    p.T_rel = T @ invert(g.keyframes[ref_frame].T_cw)
+                    views[n_kf + n] = (T, ids, uv)
+
+    def _triangulate_into(self, known: Dict[int, np.ndarray], T_cw: np.ndarray,
+                          ids: np.ndarray, uv: np.ndarray, views) -> None:
+        """Adds to ``known`` the tracks of one placed view (``T_cw``, ``ids``, ``uv``) that
+        have no map point, triangulated with the first of ``views`` (a list of
+        ``(T_cw, ids, uv)``, widest baseline first) that sees them with enough parallax."""
+        mc = self.config.mapping
+        missing = np.array([int(i) not in known for i in ids.tolist()], bool)
+        missing &= ~np.all(np.isfinite(self.graph.world_points(self.graph.lookup(ids))), axis=1)
+        for T_v, ids_v, uv_v in views:
+            if not missing.any():
+                break
+            if len(ids_v) == 0:
+                continue
+            k = _index_of(ids_v, ids[missing])
+            hit = k >= 0
+            if not hit.any():
+                continue
+            m = np.nonzero(missing)[0][hit]
+            Xn, z1, z2, par, err = triangulate_linear(uv[m], uv_v[k[hit]], T_cw, T_v, self.K)
+            ok = (z1 > 0) & (z2 > 0) & (par >= self.config.init.backward_min_parallax_deg) & \
+                (err < mc.max_reprojection_px)
+            for n, Xi in zip(m[ok], Xn[ok]):
+                known[int(ids[n])] = Xi
+            missing[m[ok]] = False
 
     def _recover_two_view(self, rec: _Frame, obs: Observations, X: np.ndarray,
                           has: np.ndarray):
@@ -1111,6 +1227,8 @@ class Odometry:
         obs_k = obs.subset(keep)
         status = RECOVERED if self._recovering else TRACKING
         if is_kf:
+            if len(g.window_frames) >= self.config.keyframe.window:
+                self._place_waiting_before()
             new = self.matcher.make_keyframe()
             allobs = Observations.concat(obs_k, new)
             g.add_keyframe(rec.index, rec.timestamp, T, allobs,
@@ -1164,6 +1282,43 @@ class Odometry:
 
 def _rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _triangulate_views(ids: np.ndarray, views, K: np.ndarray,
+                       max_reprojection_px: float = 3.0) -> np.ndarray:
+    """World points (N, 3) of tracks ``ids`` by linear triangulation over every view of
+    ``views`` (``(T_cw, ids, uv)``) that observes them; NaN where fewer than two views see a
+    track or a view's reprojection error exceeds ``max_reprojection_px``."""
+    n, m = len(ids), len(views)
+    A = np.zeros((n, 2 * m, 4))
+    count = np.zeros(n, int)
+    for v, (T, ids_v, uv_v) in enumerate(views):
+        k = _index_of(ids_v, ids)
+        hit = k >= 0
+        if not hit.any():
+            continue
+        b = bearings(uv_v[k[hit]], K)
+        P = T[:3, :]
+        A[hit, 2 * v] = b[:, :1] * P[2] - P[0]
+        A[hit, 2 * v + 1] = b[:, 1:2] * P[2] - P[1]
+        count[hit] += 1
+    X = np.full((n, 3), np.nan)
+    ok = count >= 2
+    if not ok.any():
+        return X
+    _, _, vt = np.linalg.svd(A[ok])
+    h = vt[:, -1, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X[ok] = h[:, :3] / h[:, 3:]
+    for T, ids_v, uv_v in views:
+        k = _index_of(ids_v, ids)
+        hit = (k >= 0) & np.all(np.isfinite(X), axis=1)
+        if not hit.any():
+            continue
+        uv_p, z = project_points(T, X[hit], K)
+        bad = ~(z > 0) | ~(np.linalg.norm(uv_p - uv_v[k[hit]], axis=1) < max_reprojection_px)
+        X[np.nonzero(hit)[0][bad]] = np.nan
+    return X
 
 
 def _index_of(ids_ref: np.ndarray, ids: np.ndarray) -> np.ndarray:
