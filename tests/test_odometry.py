@@ -275,7 +275,7 @@ def test_frames_before_a_replaced_reference_are_placed_backwards():
     # never gives a decidable pair (the planar ambiguity), is replaced at frame 25 once its
     # tracks run out, and the map starts from 25 -> 38. The 25 frames before it used to be
     # left unplaced (measured: 65/90 placed, ATE 7.9 % of the path with them pinned to the
-    # first placed pose); placed backwards from the map they end at 2.9 %.
+    # first placed pose); placed backwards from the map they end at 1.3 %.
     seq = make_sequence(seed=0, num_frames=90, width=320, height=240, motion="rotation",
                         scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
     frames = [seq[i] for i in range(len(seq))]
@@ -287,20 +287,76 @@ def test_frames_before_a_replaced_reference_are_placed_backwards():
     assert res.placed.all()
     a = ate(seq.ground_truth, res.trajectory, align="sim3")
     L = seq.ground_truth.path_length
-    assert a.rmse / L <= 0.04, f"ATE {100 * a.rmse / L:.2f} % of the path"
+    assert a.rmse / L <= 0.02, f"ATE {100 * a.rmse / L:.2f} % of the path"
     early = a.errors[:boot["reference"]]
-    assert early.max() < 0.2 * L and np.all(np.isfinite(early))
-    # With the backward placement's triangulation parallax set out of reach, the frames
-    # are reported, not placed.
-    _, _, res_off = _run(seq, frames, frontend__anchor_refine=True,
-                         frontend__anchor_warp="affine", init__backward_min_parallax_deg=90.0)
-    assert not res_off.placed[:boot["reference"]].any()
-    assert all("not placed" in r.reason for r in res_off.not_placed)
+    assert early.max() < 0.05 * L and np.all(np.isfinite(early))
+    # They see too few points for PnP: turned from the frame after them.
+    assert res.stats["turned_placements"] >= 20
+
+
+def _fr360(seed):
+    seq = make_sequence(seed=seed, num_frames=90, width=320, height=240, motion="rotation",
+                        scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
+    return seq, [seq[i] for i in range(len(seq))]
+
+
+def _bootstrap_rotation_error_deg(seq, boot):
+    M = seq.ground_truth.matrices
+    G = invert(M[boot["frame"]]) @ M[boot["reference"]]
+    R = from_pose7(np.asarray(boot["pose_21"]))[:3, :3]
+    return float(np.degrees(rotation_angle(R @ G[:3, :3].T)))
+
+
+def test_anchored_preset_at_fr360_rates_within_1_percent():
+    # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.55 % (default preset 2.04 %).
+    seq, frames = _fr360(1)
+    odo = Odometry(camera=seq.camera, preset="anchored")
+    results = [odo.track(f.image, f.timestamp) for f in frames]
+    _assert_finite_results(results)
+    res = odo.finish()
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
+    assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
+
+
+def test_planar_decision_takes_the_better_candidate():
+    # fr1/360-rate seed 3, affine KLT: a wall in view, the two planar candidates score
+    # within 10 % of each other for 10 frames, then a glitch makes the wrong one (rotation
+    # 4.5 deg off) win 7x. Deciding at 2 deg of parallax takes the right one first.
+    seq, frames = _fr360(3)
+    _, _, res_wait = _run(seq, frames, preset="anchored", init__planar_decision_deg=0.0)
+    assert _bootstrap_rotation_error_deg(seq, res_wait.stats["bootstraps"][0]) > 3.0
+    odo, results, res = _run(seq, frames, preset="anchored")   # decides at 2 deg
+    _assert_finite_results(results)
+    assert res.stats["planar_disambiguations"] >= 1
+    assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 1.0
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
+    rel_wait = ate(seq.ground_truth, res_wait.trajectory,
+                   align="sim3").rmse / seq.ground_truth.path_length
+    assert rel <= 0.015 and rel < 0.2 * rel_wait, (rel, rel_wait)
+
+
+def test_backward_placement_turns_frames_that_see_no_points():
+    # fr1/360-rate seed 8, anchored preset: the map starts at frame 17 and frames 0-16 share
+    # under 10 map points each; placed by a rotation-only fit to the frame after them and
+    # the map's first velocity, then by PnP on the points they triangulate (measured: 73/90
+    # placed and 4.95 % without the fallback, 90/90 and 1.34 % with it).
+    seq, frames = _fr360(8)
+    odo = Odometry(camera=seq.camera, preset="anchored")
+    results = [odo.track(f.image, f.timestamp) for f in frames]
+    _assert_finite_results(results)
+    res = odo.finish()
+    assert res.stats["turned_placements"] > 0
+    assert res.placed.all()
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
+    assert rel <= 0.02, f"ATE {100 * rel:.2f} % of the path"
 
 
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
-                          "monocular tracker measured ATE 7.5 % of the path on this sequence "
-                          "(84/90 frames placed), 7-26 % on seeds 0-6; a track sees only "
+                          "monocular tracker measured ATE 9.4 % of the path on this sequence "
+                          "(session 8, OpenCV 5.1; 7-26 % on seeds 0-6 before); a track sees "
+                          "only "
                           "~2.3 px of translation parallax against ~0.5 px of KLT error; "
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "
                           "(benches/monocular_floor.py; docs/odometry.md, known "

@@ -367,3 +367,32 @@ def test_rotation_flows_separate_rotation_from_parallax():
     uv2, _ = project(T, X, K)
     r, e = rotation_flows(uv1, uv2, T[:3, :3], K)
     assert r > 0.5 * e > 1.0
+
+
+def test_rotation_only_fit_recovers_a_pure_rotation():
+    # The backward placement's fallback for a frame that sees too few points: its rotation
+    # from a rotation-only fit to the next frame's tracks.
+    import cv2
+
+    from mambavo.eval.transforms import rotation_angle
+    from mambavo.vo_geometry import project, rotation_only_fit
+
+    K = np.array([228.5, 228.5, 159.5, 119.5])
+    rng = np.random.default_rng(5)
+    X = np.c_[rng.uniform(-2, 2, 150), rng.uniform(-1.5, 1.5, 150), rng.uniform(2, 6, 150)]
+    uv1, _ = project(np.eye(4), X, K)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0]
+    uv2, _ = project(T, X, K)
+    R = rotation_only_fit(uv1, uv2, K)
+    assert rotation_angle(R @ T[:3, :3].T) < 1e-9
+    # A frame's worth of sideways translation (7 mm at 2-6 m) biases it by about t / z
+    # (0.1 deg): the rotation-translation coupling, small over one frame.
+    T[:3, 3] = [0.007, 0.0, 0.002]
+    uv2, _ = project(T, X, K)
+    R = rotation_only_fit(uv1, uv2, K)
+    assert 0.03 < np.degrees(rotation_angle(R @ T[:3, :3].T)) < 0.2
+    with pytest.raises(ValueError, match="uv2"):
+        rotation_only_fit(uv1, uv2[:10], K)
+    with pytest.raises(ValueError, match="at least 3"):
+        rotation_only_fit(uv1[:2], uv2[:2], K)

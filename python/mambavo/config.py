@@ -77,7 +77,8 @@ class FrontendConfig:
     fb_threshold: float = 1.0
     #: KLT: normalise each image's mean and contrast (robust to exposure changes).
     normalise: bool = True
-    #: KLT: refine each track against the keyframe image it was detected in (no drift).
+    #: KLT: refine each track against the keyframe image it was detected in (no drift;
+    #: with ``anchor_warp='affine'``: the ``anchored`` preset).
     anchor_refine: bool = False
     #: KLT anchor refinement: ``"none"`` (translational Lucas-Kanade between the two
     #: images; a track whose refinement disagrees with the chained estimate by more than
@@ -152,19 +153,20 @@ class InitConfig:
     rotation_ratio: float = 0.0
     rotation_slack_px: float = 2.0
     rotation_refusals: int = 10
-    #: Frames that waited before a replaced reference are placed once the new map exists,
-    #: backwards from it, by PnP on points triangulated between them and the views after
-    #: them with at least this parallax (degrees): lower than ``mapping.min_parallax_deg``,
-    #: as these points only bridge the few frames to the map (0.5 deg left a turning
-    #: camera's first 25 frames unplaced on a synthetic sequence).
-    backward_min_parallax_deg: float = 0.2
+    #: The planar two-fold ambiguity is decided by the third-view test (PnP error of two
+    #: frames in between) only when one candidate scores under half the other; past this
+    #: parallax (degrees) the better one is taken anyway (0: never): waiting longer loses
+    #: the reference's tracks, and a glitch then decides. Measured with the affine KLT
+    #: anchors on fr1/360-rate seeds 0-9 at 2 deg: seed 3 11.4 -> 0.91 %, seed 1 1.51 ->
+    #: 0.55 %, the others within 0.7 % (docs/odometry.md, known limitations).
+    planar_decision_deg: float = 0.0
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
         _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",
-                      "backward_min_parallax_deg")
+                      "planar_decision_deg")
         _integers(self, "rotation_refusals")
 
 
@@ -428,8 +430,21 @@ def _accurate() -> Config:
     )
 
 
+def _anchored() -> Config:
+    """Drift-free KLT: each track refined against its anchor keyframe's patch, warped by
+    the local affine motion of its neighbours; the planar two-fold ambiguity decided at 2
+    deg of parallax. Measured (session 8, OpenCV 5.1): tartanair 0.034 m, kitti06 0.032 m,
+    hololens 0.291 m against the default's 0.141 / 0.043 / 0.418 m, and better on
+    rotation-heavy motion, at about half the default's frame rate (README, accuracy)."""
+    return Config(
+        frontend=FrontendConfig(anchor_refine=True, anchor_warp="affine"),
+        init=InitConfig(planar_decision_deg=2.0),
+    )
+
+
 #: Named presets: functions returning a fresh :class:`Config`.
-PRESETS = {"default": _default, "fast": _fast, "accurate": _accurate}
+PRESETS = {"default": _default, "fast": _fast, "accurate": _accurate,
+           "anchored": _anchored}
 
 
 def preset_names() -> Tuple[str, ...]:

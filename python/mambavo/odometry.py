@@ -30,9 +30,10 @@ from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
-from .vo_geometry import (TwoViewOutcome, bearings, from_pose7, interpolate_pose, invert, orthonormalise,
-                          rotation_flows, sampson_distance, solve_pnp, solve_two_view,
-                          solver_backend, to_pose7, triangulate_linear)
+from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert,
+                          orthonormalise, rotation_flows, rotation_only_fit, sampson_distance,
+                          solve_pnp, solve_two_view, solver_backend, to_pose7,
+                          triangulate_linear)
 from .vo_geometry import project as project_points
 
 __all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
@@ -820,7 +821,10 @@ class Odometry:
             scores.append(float(np.mean(errs)))
         order = np.argsort(scores)
         best, second = scores[order[0]], scores[order[1]]
-        if not np.isfinite(best) or not second > 2.0 * best + 1e-3:
+        # Past ``init.planar_decision_deg`` of parallax the better candidate is taken even
+        # when it does not clearly win: waiting longer loses the reference's tracks.
+        decide = 0 < ic.planar_decision_deg <= tv.parallax_deg
+        if not np.isfinite(best) or not (second > 2.0 * best + 1e-3 or decide):
             return tv
         T, X, valid = cands[order[0]]
         par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
@@ -977,8 +981,6 @@ class Odometry:
             p.kind = "unplaced"
             p.reason = "not placed: too few map points in view after the bootstrap"
 
-    _BACKWARD_ROUNDS = 3
-
     def _place_waiting_before(self) -> None:
         """Places the frames that waited before the bootstrap's reference, just before the
         window lets go of the keyframes they hang on (on a map the window BA has refined:
@@ -997,90 +999,68 @@ class Odometry:
     def _place_backwards(self, frames: Sequence[_Frame], ref_frame: int) -> None:
         """Places the frames that waited before the bootstrap's reference (an earlier
         reference that never gave a usable pair, e.g. a wall seen while turning), going
-        backwards from the new map: each by PnP on the map and on points triangulated
-        between the views placed after it (the keyframes, then the frames placed so far),
-        so that a frame sharing few map points with the bootstrap pair is still placed
-        through the frames in between."""
+        backwards from the new map: by PnP where a frame sees enough map points, else
+        *turned* from the frame after it — the rotation of a rotation-only fit to their
+        common tracks, the centre moved back at the map's first velocity — for at most
+        ``init.max_frames`` frames before the map. Turning beats PnP on points
+        triangulated for the purpose: their parallax is a fraction of a degree, and with
+        a rotating camera a point's depth error becomes translation error in PnP
+        (fr1/360-rate seed 0, affine KLT: 2.9 % of the path with points triangulated at
+        0.2 deg of parallax, 5.0 % at 0.5 deg, 1.3 % turned)."""
         g, tc = self.graph, self.config.tracking
-        known: Dict[int, np.ndarray] = {}        # track id -> world point, off the map
-        placed: List[Tuple[_Frame, np.ndarray, np.ndarray]] = []
-        # Placed views, latest first: a frame before them all meets its widest baseline
-        # first.
-        views = [(kf.T_cw, kf.ids, kf.uv) for _, kf in sorted(g.keyframes.items(),
-                                                               reverse=True)]
-        for a in range(len(views) - 1, 0, -1):
-            self._triangulate_into(known, *views[a], views[:a])
+        kfs = sorted(g.keyframes)
+        first = g.keyframes[kfs[0]]
+        nearest = (kfs[0], first.T_cw, first.ids, first.uv)
+        velocity = None   # world units per frame
+        if len(kfs) >= 2:
+            c0 = invert(first.T_cw)[:3, 3]
+            c1 = invert(g.keyframes[kfs[1]].T_cw)[:3, 3]
+            velocity = (c1 - c0) / (kfs[1] - kfs[0])
         for p in sorted(frames, key=lambda f: -f.index):
             if p.obs is None:
                 p.kind = "unplaced"
                 continue
             ids, uv = p.obs.ids, p.obs.uv
-            X = g.world_points(g.lookup(ids)).copy()
-            for n, i in enumerate(ids.tolist()):
-                if i in known and not np.all(np.isfinite(X[n])):
-                    X[n] = known[i]
+            p.obs = None
+            X = g.world_points(g.lookup(ids))
             has = np.all(np.isfinite(X), axis=1)
             pnp = solve_pnp(X[has], uv[has], self.K, tc.pnp_threshold_px,
                             min_inliers=tc.min_inliers, seed=self.config.seed)
-            p.obs = None
-            if not (pnp.ok and pnp.num_inliers >= tc.min_inliers):
-                p.kind = "unplaced"
-                p.reason = "not placed: too few map points in view after the bootstrap"
-                continue
-            T = orthonormalise(pnp.T_cw)
+            if pnp.ok and pnp.num_inliers >= tc.min_inliers:
+                T = orthonormalise(pnp.T_cw)
+            else:
+                T = None
+                if kfs[0] - p.index <= self.config.init.max_frames:
+                    T = self._turned_from(nearest, p.index, ids, uv, velocity)
+                if T is None:
+                    p.kind = "unplaced"
+                    p.reason = "not placed: too few map points in view after the bootstrap"
+                    continue
+                self._stats["turned_placements"] = self._stats.get("turned_placements", 0) + 1
+            nearest = (p.index, T, ids, uv)
             p.kind, p.ref = "relative", ref_frame
             p.T_rel = T @ invert(g.keyframes[ref_frame].T_cw)
-            self._triangulate_into(known, T, ids, uv, views)
-            views.append((T, ids, uv))
-            placed.append((p, ids, uv))
-        # The chain above triangulates each point from two views only, over short
-        # baselines; resection-intersection over every view that sees a point (the
-        # keyframes fixed) takes out most of the scale it drifts by.
-        n_kf = len(views) - len(placed)
-        for _ in range(self._BACKWARD_ROUNDS):
-            if not known or not placed:
-                break
-            ids_k = np.fromiter(known.keys(), np.int64, len(known))
-            X_k = _triangulate_views(ids_k, views, self.K)
-            good = np.all(np.isfinite(X_k), axis=1)
-            known = {int(i): x for i, x in zip(ids_k[good], X_k[good])}
-            for n, (p, ids, uv) in enumerate(placed):
-                X = g.world_points(g.lookup(ids)).copy()
-                k = _index_of(ids_k[good], ids)
-                off = (k >= 0) & ~np.all(np.isfinite(X), axis=1)
-                X[off] = X_k[good][k[off]]
-                has = np.all(np.isfinite(X), axis=1)
-                pnp = solve_pnp(X[has], uv[has], self.K, tc.pnp_threshold_px,
-                                min_inliers=tc.min_inliers, seed=self.config.seed)
-                if pnp.ok and pnp.num_inliers >= tc.min_inliers:
-                    T = orthonormalise(pnp.T_cw)
-                    p.T_rel = T @ invert(g.keyframes[ref_frame].T_cw)
-                    views[n_kf + n] = (T, ids, uv)
 
-    def _triangulate_into(self, known: Dict[int, np.ndarray], T_cw: np.ndarray,
-                          ids: np.ndarray, uv: np.ndarray, views) -> None:
-        """Adds to ``known`` the tracks of one placed view (``T_cw``, ``ids``, ``uv``) that
-        have no map point, triangulated with the first of ``views`` (a list of
-        ``(T_cw, ids, uv)``, widest baseline first) that sees them with enough parallax."""
-        mc = self.config.mapping
-        missing = np.array([int(i) not in known for i in ids.tolist()], bool)
-        missing &= ~np.all(np.isfinite(self.graph.world_points(self.graph.lookup(ids))), axis=1)
-        for T_v, ids_v, uv_v in views:
-            if not missing.any():
-                break
-            if len(ids_v) == 0:
-                continue
-            k = _index_of(ids_v, ids[missing])
-            hit = k >= 0
-            if not hit.any():
-                continue
-            m = np.nonzero(missing)[0][hit]
-            Xn, z1, z2, par, err = triangulate_linear(uv[m], uv_v[k[hit]], T_cw, T_v, self.K)
-            ok = (z1 > 0) & (z2 > 0) & (par >= self.config.init.backward_min_parallax_deg) & \
-                (err < mc.max_reprojection_px)
-            for n, Xi in zip(m[ok], Xn[ok]):
-                known[int(ids[n])] = Xi
-            missing[m[ok]] = False
+    def _turned_from(self, nearest, index: int, ids: np.ndarray, uv: np.ndarray,
+                     velocity: Optional[np.ndarray]) -> Optional[np.ndarray]:
+        """T_cw of frame ``index``, before the placed view ``nearest`` (``(index, T_cw,
+        ids, uv)``, at most 3 frames later): the rotation of a rotation-only fit to their
+        common tracks (biased by about t / z: 0.1 deg over a frame's 7 mm at 4 m), the
+        centre moved back by ``velocity`` per frame. None without ``tracking.min_inliers``
+        common tracks or a velocity."""
+        q, T_q, ids_q, uv_q = nearest
+        if velocity is None or q - index > 3:
+            return None
+        k = _index_of(ids_q, ids)
+        m = k >= 0
+        if m.sum() < self.config.tracking.min_inliers:
+            return None
+        R = rotation_only_fit(uv_q[k[m]], uv[m], self.K) @ T_q[:3, :3]
+        c = invert(T_q)[:3, 3] - velocity * (q - index)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = -R @ c
+        return orthonormalise(T)
 
     def _recover_two_view(self, rec: _Frame, obs: Observations, X: np.ndarray,
                           has: np.ndarray):
@@ -1282,43 +1262,6 @@ class Odometry:
 
 def _rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def _triangulate_views(ids: np.ndarray, views, K: np.ndarray,
-                       max_reprojection_px: float = 3.0) -> np.ndarray:
-    """World points (N, 3) of tracks ``ids`` by linear triangulation over every view of
-    ``views`` (``(T_cw, ids, uv)``) that observes them; NaN where fewer than two views see a
-    track or a view's reprojection error exceeds ``max_reprojection_px``."""
-    n, m = len(ids), len(views)
-    A = np.zeros((n, 2 * m, 4))
-    count = np.zeros(n, int)
-    for v, (T, ids_v, uv_v) in enumerate(views):
-        k = _index_of(ids_v, ids)
-        hit = k >= 0
-        if not hit.any():
-            continue
-        b = bearings(uv_v[k[hit]], K)
-        P = T[:3, :]
-        A[hit, 2 * v] = b[:, :1] * P[2] - P[0]
-        A[hit, 2 * v + 1] = b[:, 1:2] * P[2] - P[1]
-        count[hit] += 1
-    X = np.full((n, 3), np.nan)
-    ok = count >= 2
-    if not ok.any():
-        return X
-    _, _, vt = np.linalg.svd(A[ok])
-    h = vt[:, -1, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X[ok] = h[:, :3] / h[:, 3:]
-    for T, ids_v, uv_v in views:
-        k = _index_of(ids_v, ids)
-        hit = (k >= 0) & np.all(np.isfinite(X), axis=1)
-        if not hit.any():
-            continue
-        uv_p, z = project_points(T, X[hit], K)
-        bad = ~(z > 0) | ~(np.linalg.norm(uv_p - uv_v[k[hit]], axis=1) < max_reprojection_px)
-        X[np.nonzero(hit)[0][bad]] = np.nan
-    return X
 
 
 def _index_of(ids_ref: np.ndarray, ids: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from .eval.transforms import matrices_to_poses, poses_to_matrices
 __all__ = [
     "to_pose7", "from_pose7", "invert", "project", "bearings", "triangulate_linear",
     "solve_pnp", "solve_two_view", "PnPOutcome", "TwoViewOutcome", "solver_backend",
-    "interpolate_pose", "sampson_distance", "rotation_flows",
+    "interpolate_pose", "sampson_distance", "rotation_flows", "rotation_only_fit",
 ]
 
 
@@ -146,6 +146,24 @@ def sampson_distance(uv1: np.ndarray, uv2: np.ndarray, T_21: np.ndarray, K: np.n
 
 
 # --- solvers ----------------------------------------------------------------------------
+def rotation_only_fit(uv1: np.ndarray, uv2: np.ndarray, K) -> np.ndarray:
+    """The rotation ``R`` (3x3) that best maps the bearings of ``uv1`` onto those of
+    ``uv2`` (``b2 ≈ R b1``, least squares on unit bearings: Kabsch), i.e. the pair's motion
+    if the camera only turned."""
+    K = np.asarray(K, np.float64)
+    uv1, uv2 = np.asarray(uv1, np.float64), np.asarray(uv2, np.float64)
+    if uv1.ndim != 2 or uv1.shape[1] != 2 or uv2.shape != uv1.shape:
+        raise ValueError(f"uv1 and uv2 must both be (N, 2) arrays; got uv1 {uv1.shape}, "
+                         f"uv2 {uv2.shape}")
+    if len(uv1) < 3:
+        raise ValueError(f"a rotation-only fit needs at least 3 pairs, got {len(uv1)}")
+    b1, b2 = bearings(uv1, K), bearings(uv2, K)
+    n1 = b1 / np.linalg.norm(b1, axis=1, keepdims=True)
+    n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(n2.T @ n1)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
 def rotation_flows(uv1: np.ndarray, uv2: np.ndarray, R_21: np.ndarray, K
                     ) -> Tuple[float, float]:
     """Median image motion (px) of the pair ``uv1`` -> ``uv2`` left after compensating
@@ -154,11 +172,8 @@ def rotation_flows(uv1: np.ndarray, uv2: np.ndarray, R_21: np.ndarray, K
     translation stands in for rotation: the small-baseline rotation-translation ambiguity
     (used by the monocular bootstrap, ``init.rotation_ratio``)."""
     K = np.asarray(K, np.float64)
-    b1, b2 = bearings(uv1, K), bearings(uv2, K)
-    n1 = b1 / np.linalg.norm(b1, axis=1, keepdims=True)
-    n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
-    U, _, Vt = np.linalg.svd(n2.T @ n1)
-    R_rot = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    b1 = bearings(uv1, K)
+    R_rot = rotation_only_fit(uv1, uv2, K)
 
     def residual(R):
         T = np.eye(4)

@@ -252,7 +252,9 @@ class KLTMatcher:
             return A
         src, dst = src.astype(np.float64), dst.astype(np.float64)
         k = min(self.cfg.anchor_neighbours, len(src))
-        d2 = ((src[:, None, :] - src[None, :, :]) ** 2).sum(-1)
+        dx = src[:, None, 0] - src[None, :, 0]
+        dy = src[:, None, 1] - src[None, :, 1]
+        d2 = dx * dx + dy * dy
         nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
         X = np.concatenate([src[nn] - src[:, None, :], np.ones((len(src), k, 1))], -1)
         Y = dst[nn] - dst[:, None, :]
@@ -280,7 +282,9 @@ class KLTMatcher:
         if len(idx) == 0:
             return out, ok
         margin = 6                      # search range around the chained estimate (px)
-        S = self._win[0] + 2 * margin
+        rw = int(__import__("os").environ.get("RWIN", self._win[0]))
+        win = (rw, rw)
+        S = win[0] + 2 * margin
         q = np.arange(S, dtype=np.float32) - np.float32((S - 1) / 2)
         qy, qx = np.meshgrid(q, q, indexing="ij")
         for a in np.unique(self._anchor[idx]).tolist():
@@ -314,7 +318,7 @@ class KLTMatcher:
             guess = centre + (uv[idx[loc]].astype(np.float32) - c_int)
             res, st, _ = cv2.calcOpticalFlowPyrLK(
                 tmpl, cur, centre.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
-                winSize=self._win, maxLevel=0, criteria=self._criteria,
+                winSize=win, maxLevel=0, criteria=self._criteria,
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=1e-5)
             res = res.reshape(-1, 2) - centre + c_int
             d = np.linalg.norm(res - uv[idx[loc]], axis=1)
@@ -327,7 +331,9 @@ class KLTMatcher:
     def _normalise_tiles(mosaic: np.ndarray, rows: int, cols: int, S: int) -> np.ndarray:
         """Each S x S tile to mean 128 and standard deviation 40 (uint8)."""
         t = mosaic.reshape(rows, S, cols, S).astype(np.float32)
-        m = t.mean(axis=(1, 3), keepdims=True)
-        sd = np.maximum(t.std(axis=(1, 3), keepdims=True), 1e-3)
+        n = np.float32(S * S)
+        m = np.add.reduce(t, axis=(1, 3), keepdims=True) / n
+        x = t - m
+        sd = np.maximum(np.sqrt(np.add.reduce(x * x, axis=(1, 3), keepdims=True) / n), 1e-3)
         return np.clip((t - m) * (40.0 / sd) + 128.0, 0, 255).astype(np.uint8) \
             .reshape(rows * S, cols * S)
