@@ -310,10 +310,8 @@ def _bootstrap_rotation_error_deg(seq, boot):
 def test_anchored_preset_at_fr360_rates_within_1_percent():
     # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.55 % (default preset 2.04 %).
     seq, frames = _fr360(1)
-    odo = Odometry(camera=seq.camera, preset="anchored")
-    results = [odo.track(f.image, f.timestamp) for f in frames]
+    _, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
-    res = odo.finish()
     assert res.placed.all()
     rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
@@ -343,10 +341,8 @@ def test_backward_placement_turns_frames_that_see_no_points():
     # the map's first velocity, then by PnP on the points they triangulate (measured: 73/90
     # placed and 4.95 % without the fallback, 90/90 and 1.34 % with it).
     seq, frames = _fr360(8)
-    odo = Odometry(camera=seq.camera, preset="anchored")
-    results = [odo.track(f.image, f.timestamp) for f in frames]
+    _, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
-    res = odo.finish()
     assert res.stats["turned_placements"] > 0
     assert res.placed.all()
     rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
