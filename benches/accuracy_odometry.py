@@ -3,6 +3,7 @@
     python benches/accuracy_odometry.py                        # everything, markdown table
     python benches/accuracy_odometry.py --frontends klt orb --synthetic-seeds 0 1
     python benches/accuracy_odometry.py --json out.json
+    python benches/accuracy_odometry.py --preset anchored --frontends klt --refine none
 
 Rows: the real development sequences in ``../shared/data/sequences`` (when present) and
 synthetic sequences from :mod:`mambavo.data.synthetic` (320x240, 90 frames, room with
@@ -62,6 +63,7 @@ def run_one(camera, frames, ground_truth, **overrides) -> Dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frontends", nargs="+", default=["klt", "orb", "sift", "learned"])
+    p.add_argument("--preset", default="default", help="configuration preset, e.g. anchored")
     p.add_argument("--refine", nargs="+", default=["none", "gmm"])
     p.add_argument("--synthetic-seeds", type=int, nargs="*", default=[0, 1, 2])
     p.add_argument("--skip-real", action="store_true")
@@ -94,7 +96,7 @@ def main(argv=None) -> int:
     for name, camera, frames, gt in rows:
         results[name] = {}
         for fe, rf in configs:
-            r = run_one(camera, frames, gt, frontend=fe, refine=rf)
+            r = run_one(camera, frames, gt, preset=args.preset, frontend=fe, refine=rf)
             results[name][f"{fe}/{rf}"] = r
             msg = r.get("error") or (f"ATE {r['ate_m']:.3f} m ({r['ate_pct']:.2f} %), "
                                      f"{r['placed']}/{r['frames']} placed, {r['fps']:.1f} fps")

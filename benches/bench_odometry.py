@@ -3,6 +3,7 @@
     python benches/bench_odometry.py                       # everything
     python benches/bench_odometry.py --frontends klt orb   # some front ends
     python benches/bench_odometry.py --skip-memory --json out.json
+    python benches/bench_odometry.py --preset anchored --frontends klt
 
 1. **Speed.** For each classical front end, `Odometry.track` on
    - a synthetic 640x480 sequence (room with boxes, slow motion; frames rendered before the
@@ -65,11 +66,11 @@ def trim_heap() -> None:
 
 
 
-def time_tracking(camera, frames, frontend: str, warmup: int = 0):
+def time_tracking(camera, frames, frontend: str, warmup: int = 0, preset: str = "default"):
     """(frames/s, result) of tracking ``frames`` (a list of Frame or a callable i -> Frame)."""
     from mambavo.odometry import Odometry
 
-    odo = Odometry(camera=camera, frontend=frontend)
+    odo = Odometry(camera=camera, preset=preset, frontend=frontend)
     n = len(frames) if not callable(frames) else warmup
     get = frames if callable(frames) else frames.__getitem__
     t0 = time.perf_counter()
@@ -80,7 +81,7 @@ def time_tracking(camera, frames, frontend: str, warmup: int = 0):
     return n / dt, odo.finish()
 
 
-def bench_speed(frontends, n_frames: int, out: dict) -> None:
+def bench_speed(frontends, n_frames: int, out: dict, preset: str = "default") -> None:
     from mambavo.data.synthetic import make_sequence
     from mambavo.eval import ate
 
@@ -90,7 +91,7 @@ def bench_speed(frontends, n_frames: int, out: dict) -> None:
     path = float(np.sum(np.linalg.norm(np.diff(seq.ground_truth.positions, axis=0), axis=1)))
     rows = out.setdefault("speed", [])
     for fe in frontends:
-        fps, res = time_tracking(seq.camera, frames, fe)
+        fps, res = time_tracking(seq.camera, frames, fe, preset=preset)
         try:
             rel = 100 * ate(seq.ground_truth, res.trajectory, align="sim3").rmse / path
         except ValueError:   # nothing placed: no alignment
@@ -109,8 +110,9 @@ def bench_speed(frontends, n_frames: int, out: dict) -> None:
     tseq = load_sequence(tart)
     tframes = [tseq[i] for i in range(len(tseq))]
     for fe in frontends:
-        fps, res = time_tracking(tseq.camera, tframes, fe)
-        fps_io, _ = time_tracking(tseq.camera, tseq.__getitem__, fe, warmup=len(tseq))
+        fps, res = time_tracking(tseq.camera, tframes, fe, preset=preset)
+        fps_io, _ = time_tracking(tseq.camera, tseq.__getitem__, fe, warmup=len(tseq),
+                                  preset=preset)
         try:
             a_m = ate(tseq.ground_truth, res.trajectory, align="sim3").rmse
         except ValueError:
@@ -123,13 +125,14 @@ def bench_speed(frontends, n_frames: int, out: dict) -> None:
               flush=True)
 
 
-def bench_memory(n_frames: int, out: dict, width: int = 640, height: int = 480) -> None:
+def bench_memory(n_frames: int, out: dict, width: int = 640, height: int = 480,
+                 preset: str = "default") -> None:
     from mambavo.data.synthetic import make_sequence
     from mambavo.odometry import Odometry
 
     seq = make_sequence(seed=3, num_frames=n_frames, width=width, height=height,
                         motion="slow", scene="boxes", noise=1.0)
-    odo = Odometry(camera=seq.camera)
+    odo = Odometry(camera=seq.camera, preset=preset)
     marks, trimmed = {}, {}
     checkpoints = sorted({200, n_frames // 2, n_frames})
     for i in range(n_frames):
@@ -164,6 +167,7 @@ def bench_memory(n_frames: int, out: dict, width: int = 640, height: int = 480) 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frontends", nargs="+", default=["klt", "orb", "sift"])
+    p.add_argument("--preset", default="default", help="configuration preset, e.g. anchored")
     p.add_argument("--frames", type=int, default=150, help="synthetic speed run length")
     p.add_argument("--memory-frames", type=int, default=1000)
     p.add_argument("--skip-memory", action="store_true")
@@ -183,9 +187,9 @@ def main(argv=None) -> int:
           f"load average: {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else "")
     out: dict = {}
     if not args.skip_speed:
-        bench_speed(args.frontends, args.frames, out)
+        bench_speed(args.frontends, args.frames, out, preset=args.preset)
     if not args.skip_memory:
-        bench_memory(args.memory_frames, out)
+        bench_memory(args.memory_frames, out, preset=args.preset)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
     return 0

@@ -2,6 +2,7 @@
 
     python benches/tracker_floor.py                               # fr1/360 rates, seeds 0-4
     python benches/tracker_floor.py --motions slow fast --seeds 0 1 --json out.json
+    python benches/tracker_floor.py --preset anchored --seeds 0 1 2 3 4 5 6 7 8 9
 
 For each synthetic sequence (320x240, 90 frames, room with boxes, noise 1; rotation-heavy
 motion at TUM fr1/360's rates by default) the monocular tracker runs with every keyframe
@@ -122,11 +123,12 @@ def main() -> None:
     ap.add_argument("--rotation-rates", type=float, nargs=3, default=FR360,
                     metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
                     help="rates of the rotation-heavy walk (default: TUM fr1/360's)")
+    ap.add_argument("--preset", default="default", help="configuration preset, e.g. anchored")
     ap.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
                     help="a configuration override, e.g. ba__anchor_keyframes=4")
     ap.add_argument("--json", help="also write the rows as JSON here")
     args = ap.parse_args()
-    overrides = {"keyframe__window": 90}
+    overrides = {"preset": args.preset, "keyframe__window": 90}
     for o in args.override:
         k, v = o.split("=", 1)
         overrides[k] = json.loads(v)
