@@ -282,8 +282,7 @@ class KLTMatcher:
         if len(idx) == 0:
             return out, ok
         margin = 6                      # search range around the chained estimate (px)
-        rw = int(__import__("os").environ.get("RWIN", self._win[0]))
-        win = (rw, rw)
+        win = self._win
         S = win[0] + 2 * margin
         q = np.arange(S, dtype=np.float32) - np.float32((S - 1) / 2)
         qy, qx = np.meshgrid(q, q, indexing="ij")
