@@ -122,8 +122,13 @@ def test_amp_coordinates_and_losses_close_to_fp32():
         pt = mb.p_t[mb.mask]
         assert (pt.to(torch.bfloat16).float() != pt).float().mean() > 0.5
         if torch.equal(ma.mask, mb.mask):
-            assert torch.equal(ma.p_r, mb.p_r)
-            assert float((ma.p_t - mb.p_t)[ma.mask].norm(dim=-1).median()) < 0.05
+            # The fine stage's best reference pixel is an argmax over a 10 x 10 window: on
+            # the untrained network a near-tie can flip under bfloat16 (seen for 1 match
+            # in 20 with torch 2.16), so most, not all, must agree; where they agree the
+            # sub-pixel targets must be close.
+            same = (ma.p_r == mb.p_r).all(-1) & ma.mask
+            assert float(same.sum()) >= 0.9 * float(ma.mask.sum())
+            assert float((ma.p_t - mb.p_t)[same].norm(dim=-1).median()) < 0.05
         assert mbf == pytest.approx(m32, rel=0.1), (mbf, m32)
         assert pbf == pytest.approx(p32, rel=0.3), (pbf, p32)
         assert _cos(gbf, g32) > 0.95
