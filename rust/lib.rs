@@ -8,6 +8,7 @@ pub mod bow;
 pub mod camera;
 pub mod error;
 pub mod keyframe;
+pub mod klt;
 pub mod lie;
 pub mod pnp;
 pub mod posegraph;

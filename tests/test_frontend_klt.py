@@ -83,3 +83,40 @@ def test_anchor_warp_config_is_validated():
         Config.from_preset("default", frontend__anchor_neighbours=2)
     with pytest.raises(ValueError, match="anchor_tolerance_px"):
         Config.from_preset("default", frontend__anchor_tolerance_px=0)
+
+
+def test_rust_anchor_refinement_recovers_a_shifted_patch_and_validates_its_input():
+    from mambavo import _core
+
+    rng = np.random.default_rng(0)
+    import cv2
+
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
+    img = np.clip((base - base.mean()) * 3 + 128, 0, 255).astype(np.uint8)
+    shift = np.array([2.3, -1.6])
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    # The current image: shifted, darker and lower in contrast (exposure).
+    cur = cv2.warpAffine((0.6 * img + 30).astype(np.uint8), M, (160, 120),
+                         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    anchor_uv = np.array([[50.0, 40.0], [80.0, 60.0], [110.0, 70.0], [60.0, 80.0],
+                          [90.0, 35.0], [120.0, 50.0]])
+    truth = anchor_uv + shift
+    guess = truth + np.array([1.1, -0.8])     # a drifted chained estimate
+    idx = np.zeros(len(anchor_uv), np.int64)
+    uv, ok = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess)
+    assert ok.all()
+    assert np.abs(uv - truth).max() < 0.05, uv - truth
+    with pytest.raises(TypeError, match="current"):
+        _core._klt_refine_affine([img], cur.astype(np.float32), idx, anchor_uv, guess)
+    with pytest.raises(ValueError, match="anchors\\[0\\]"):
+        _core._klt_refine_affine([img[:, :100].copy()], cur, idx, anchor_uv, guess)
+    with pytest.raises(ValueError, match="anchor_of"):
+        _core._klt_refine_affine([img], cur, idx + 1, anchor_uv, guess)
+    with pytest.raises(ValueError, match="guess"):
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, guess[:3])
+    with pytest.raises(ValueError, match="win"):
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, guess, win=20)
+    with pytest.raises(ValueError, match="finite"):
+        bad = guess.copy()
+        bad[0, 0] = np.nan
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, bad)

@@ -81,6 +81,7 @@ def test_presets_and_overrides():
     dict(frontend="superglue"), dict(refine="magic"), dict(ba__iterations=0),
     dict(bogus=1), dict(keyframe__bogus=1), dict(nosection__x=1), dict(keyframe={"window": 1}),
     dict(frontend__win_size=8), dict(tracking__min_inliers=2), dict(ba__chord_threshold=-0.1),
+    dict(init__planar_decision_frames=0),
     dict(ba__anchor_keyframes=-1), dict(ba__n_fixed_anchored=3), dict(ba__anchor_keyframes=1.5),
     dict(init__rotation_ratio=-1.0), dict(init__rotation_refusals=1.5),
 ])
@@ -308,7 +309,7 @@ def _bootstrap_rotation_error_deg(seq, boot):
 
 
 def test_anchored_preset_at_fr360_rates_within_1_percent():
-    # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.55 % (default preset 2.04 %).
+    # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.49 % (default preset 2.04 %).
     seq, frames = _fr360(1)
     _, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
@@ -317,22 +318,24 @@ def test_anchored_preset_at_fr360_rates_within_1_percent():
     assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 
-def test_planar_decision_takes_the_better_candidate():
-    # fr1/360-rate seed 3, affine KLT: a wall in view, the two planar candidates score
-    # within 10 % of each other for 10 frames, then a glitch makes the wrong one (rotation
-    # 4.5 deg off) win 7x. Deciding at 2 deg of parallax takes the right one first.
+def test_planar_decision_waits_for_the_same_winner_three_frames_in_a_row():
+    # fr1/360-rate seed 3, anchored preset: a wall in view, the two planar candidates score
+    # within 2x of each other. Taking the better one at the first frame past 2 deg of
+    # parallax takes a glitch's winner (measured: rotation 2.69 deg off, translation
+    # direction 52 deg off, ATE 8.6 %); waiting until the same candidate has won 3 frames
+    # in a row takes the right one 3 frames later (0.09 deg, 1.2 deg, ATE 0.98 %).
     seq, frames = _fr360(3)
-    _, _, res_wait = _run(seq, frames, preset="anchored", init__planar_decision_deg=0.0)
-    assert _bootstrap_rotation_error_deg(seq, res_wait.stats["bootstraps"][0]) > 3.0
-    odo, results, res = _run(seq, frames, preset="anchored")   # decides at 2 deg
+    _, _, res_first = _run(seq, frames, preset="anchored", init__planar_decision_frames=1)
+    assert _bootstrap_rotation_error_deg(seq, res_first.stats["bootstraps"][0]) > 2.0
+    odo, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
     assert res.stats["planar_disambiguations"] >= 1
-    assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 1.0
+    assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 0.5
     assert res.placed.all()
     rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
-    rel_wait = ate(seq.ground_truth, res_wait.trajectory,
-                   align="sim3").rmse / seq.ground_truth.path_length
-    assert rel <= 0.015 and rel < 0.2 * rel_wait, (rel, rel_wait)
+    rel_first = ate(seq.ground_truth, res_first.trajectory,
+                    align="sim3").rmse / seq.ground_truth.path_length
+    assert rel <= 0.015 and rel < 0.2 * rel_first, (rel, rel_first)
 
 
 def test_backward_placement_turns_frames_that_see_no_points():

@@ -160,6 +160,8 @@ class InitConfig:
     #: anchors on fr1/360-rate seeds 0-9 at 2 deg: seed 3 11.4 -> 0.91 %, seed 1 1.51 ->
     #: 0.55 %, the others within 0.7 % (docs/odometry.md, known limitations).
     planar_decision_deg: float = 0.0
+    #: Frames in a row that the same candidate must win past ``planar_decision_deg``.
+    planar_decision_frames: int = 1
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
@@ -167,7 +169,8 @@ class InitConfig:
                   "min_tracks")
         _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",
                       "planar_decision_deg")
-        _integers(self, "rotation_refusals")
+        _integers(self, "rotation_refusals", "planar_decision_frames")
+        _positive(self, "planar_decision_frames")
 
 
 @dataclass
@@ -432,13 +435,15 @@ def _accurate() -> Config:
 
 def _anchored() -> Config:
     """Drift-free KLT: each track refined against its anchor keyframe's patch, warped by
-    the local affine motion of its neighbours; the planar two-fold ambiguity decided at 2
-    deg of parallax. Measured (session 8, OpenCV 5.1): tartanair 0.034 m, kitti06 0.032 m,
-    hololens 0.291 m against the default's 0.141 / 0.043 / 0.418 m, and better on
-    rotation-heavy motion, at about half the default's frame rate (README, accuracy)."""
+    the local affine motion of its neighbours (the Rust core's ``_klt_refine_affine``);
+    the planar two-fold ambiguity decided at 2 deg of parallax once the same candidate has
+    won 3 frames in a row. Measured (session 9, OpenCV 5.1, the shared 2-core box):
+    tartanair 0.034 m, kitti06 0.026 m, hololens 0.377 m against the default's 0.141 /
+    0.043 / 0.418 m, and better on rotation-heavy motion, at about 0.7 x the default's
+    frame rate (README, accuracy)."""
     return Config(
         frontend=FrontendConfig(anchor_refine=True, anchor_warp="affine"),
-        init=InitConfig(planar_decision_deg=2.0),
+        init=InitConfig(planar_decision_deg=2.0, planar_decision_frames=3),
     )
 
 

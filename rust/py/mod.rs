@@ -5,6 +5,7 @@ mod ba;
 mod bow;
 mod geometric;
 mod keyframe;
+mod klt;
 mod lie;
 mod posegraph;
 pub mod validate;
@@ -17,6 +18,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     ba::register(m)?;
     posegraph::register(m)?;
     keyframe::register(m)?;
+    klt::register(m)?;
     bow::register(m)?;
     Ok(())
 }

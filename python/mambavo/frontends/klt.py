@@ -242,97 +242,32 @@ class KLTMatcher:
             ok[sel[~good]] = False
         return out, ok
 
-    def _local_affines(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-        """(N, 2, 2) linear part of the anchor-to-current motion around each of one anchor
-        image's tracks (``src`` anchor pixels, ``dst`` chained estimates): least squares
-        over its nearest tracks (identity where there are too few or the fit is
-        degenerate)."""
-        A = np.tile(np.eye(2), (len(src), 1, 1))
-        if len(src) < 6:
-            return A
-        src, dst = src.astype(np.float64), dst.astype(np.float64)
-        k = min(self.cfg.anchor_neighbours, len(src))
-        dx = src[:, None, 0] - src[None, :, 0]
-        dy = src[:, None, 1] - src[None, :, 1]
-        d2 = dx * dx + dy * dy
-        nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
-        X = np.concatenate([src[nn] - src[:, None, :], np.ones((len(src), k, 1))], -1)
-        Y = dst[nn] - dst[:, None, :]
-        sol = np.linalg.solve(np.einsum("nki,nkj->nij", X, X) + 1e-6 * np.eye(3),
-                              np.einsum("nki,nkj->nij", X, Y))
-        Ai = np.transpose(sol[:, :2, :], (0, 2, 1))
-        det = np.linalg.det(Ai)
-        fine = np.all(np.isfinite(Ai), axis=(1, 2)) & (det > 0.25) & (det < 4.0)
-        A[fine] = Ai[fine]
-        return A
-
     def _refine_affine(self, gray: np.ndarray, uv: np.ndarray, ok: np.ndarray):
         """Lucas-Kanade of each track against its anchor patch warped by the local affine
-        motion of its neighbours (``_local_affines``), on normalised patches.
+        motion of its ``anchor_neighbours`` nearest tracks of the same anchor image, on
+        patches normalised to a common mean and contrast (exposure), from the chained
+        estimate (the Rust core's ``_klt_refine_affine``; ``rust/klt.rs`` has the method).
+        A refinement that fails, or that disagrees with the chained estimate by more than
+        ``anchor_tolerance_px``, keeps the chained estimate."""
+        from .. import _core
 
-        Per anchor image, the tracks' patches are laid out as tiles of a mosaic: the anchor
-        patches warped into the current frame's geometry, and the current image around
-        each chained estimate (an integer shift, so exact); each tile is normalised to mean
-        128 and standard deviation 40 (exposure), then one Lucas-Kanade call refines every
-        track from its chained estimate. A refinement that disagrees with the chained
-        estimate by more than ``anchor_tolerance_px`` keeps the chained estimate."""
-        cv2 = self._cv2
         out = uv.copy()
         idx = np.nonzero(ok)[0]
         if len(idx) == 0:
             return out, ok
-        margin = 6                      # search range around the chained estimate (px)
-        win = self._win
-        S = win[0] + 2 * margin
-        q = np.arange(S, dtype=np.float32) - np.float32((S - 1) / 2)
-        qy, qx = np.meshgrid(q, q, indexing="ij")
-        for a in np.unique(self._anchor[idx]).tolist():
-            img = self._anchors.get(a)
-            loc = np.nonzero(self._anchor[idx] == a)[0]
-            if img is None:
-                continue
-            n = len(loc)
-            cols = int(np.ceil(np.sqrt(n)))
-            rows = int(np.ceil(n / cols))
-            anc = self._anchor_uv[idx[loc]]
-            Ainv = np.linalg.inv(self._local_affines(anc, uv[idx[loc]])).astype(np.float32)
-            anc = anc.astype(np.float32)
-            c_int = np.rint(uv[idx[loc]]).astype(np.float32)
-            tiles = np.zeros((rows * cols, 4, S, S), np.float32)
-            tiles[:n, 0] = anc[:, 0, None, None] + Ainv[:, 0, 0, None, None] * qx + \
-                Ainv[:, 0, 1, None, None] * qy
-            tiles[:n, 1] = anc[:, 1, None, None] + Ainv[:, 1, 0, None, None] * qx + \
-                Ainv[:, 1, 1, None, None] * qy
-            tiles[:n, 2] = c_int[:, 0, None, None] + qx
-            tiles[:n, 3] = c_int[:, 1, None, None] + qy
-            maps = tiles.reshape(rows, cols, 4, S, S).transpose(2, 0, 3, 1, 4) \
-                .reshape(4, rows * S, cols * S)
-            tmpl = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_REPLICATE)
-            cur = cv2.remap(gray, maps[2], maps[3], cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_REPLICATE)
-            tmpl, cur = (self._normalise_tiles(m, rows, cols, S) for m in (tmpl, cur))
-            r, c = np.divmod(np.arange(n), cols)
-            centre = np.stack([c * S, r * S], 1).astype(np.float32) + np.float32((S - 1) / 2)
-            guess = centre + (uv[idx[loc]].astype(np.float32) - c_int)
-            res, st, _ = cv2.calcOpticalFlowPyrLK(
-                tmpl, cur, centre.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
-                winSize=win, maxLevel=0, criteria=self._criteria,
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, minEigThreshold=1e-5)
-            res = res.reshape(-1, 2) - centre + c_int
-            d = np.linalg.norm(res - uv[idx[loc]], axis=1)
-            good = st.reshape(-1).astype(bool) & np.all(np.isfinite(res), axis=1) & \
-                (d < self.cfg.anchor_tolerance_px)
-            out[idx[loc[good]]] = res[good]
+        keys = np.unique(self._anchor[idx])
+        have = np.array([int(k) in self._anchors for k in keys])
+        keys = keys[have]
+        idx = idx[np.isin(self._anchor[idx], keys)]
+        if len(idx) == 0:
+            return out, ok
+        images = [self._anchors[int(k)] for k in keys]
+        res, good = _core._klt_refine_affine(
+            images, np.ascontiguousarray(gray),
+            np.searchsorted(keys, self._anchor[idx]).astype(np.int64),
+            self._anchor_uv[idx].astype(np.float64), uv[idx].astype(np.float64),
+            neighbours=self.cfg.anchor_neighbours, win=self.cfg.win_size, margin=6)
+        d = np.linalg.norm(res - uv[idx], axis=1)
+        good &= d < self.cfg.anchor_tolerance_px
+        out[idx[good]] = res[good].astype(np.float32)
         return out, ok
-
-    @staticmethod
-    def _normalise_tiles(mosaic: np.ndarray, rows: int, cols: int, S: int) -> np.ndarray:
-        """Each S x S tile to mean 128 and standard deviation 40 (uint8)."""
-        t = mosaic.reshape(rows, S, cols, S).astype(np.float32)
-        n = np.float32(S * S)
-        m = np.add.reduce(t, axis=(1, 3), keepdims=True) / n
-        x = t - m
-        sd = np.maximum(np.sqrt(np.add.reduce(x * x, axis=(1, 3), keepdims=True) / n), 1e-3)
-        return np.clip((t - m) * (40.0 / sd) + 128.0, 0, 255).astype(np.uint8) \
-            .reshape(rows * S, cols * S)

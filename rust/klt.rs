@@ -1,0 +1,440 @@
+//! Lucas-Kanade refinement of KLT tracks against their anchor patches (the `klt` front end's
+//! `anchor_warp="affine"`): chained frame-to-frame tracking drifts, so each track is
+//! re-registered against the keyframe image where it was detected.
+//!
+//! For each track the anchor patch is resampled through the inverse of the local affine
+//! motion around the track (`ainv`, fitted from the track's neighbours), so that it has the
+//! current frame's geometry; then translational Lucas-Kanade (template gradients, Scharr,
+//! fixed Hessian; OpenCV's `calcOpticalFlowPyrLK` iteration on one level) refines the
+//! position from the chained estimate, with both windows normalised to a common mean and
+//! contrast (an exposure change breaks brightness constancy): the current window at every
+//! iteration, over exactly the pixels compared. Everything is in `f32`: no 8-bit
+//! quantisation of the warped template.
+
+use crate::error::{Error, Result};
+use rayon::prelude::*;
+
+/// A borrowed 8-bit grey image, row-major.
+#[derive(Clone, Copy, Debug)]
+pub struct GrayImage<'a> {
+    data: &'a [u8],
+    width: usize,
+    height: usize,
+}
+
+impl<'a> GrayImage<'a> {
+    pub fn new(data: &'a [u8], width: usize, height: usize, name: &str) -> Result<Self> {
+        if width < 2 || height < 2 {
+            return Err(Error::invalid(name, format!("an image of at least 2 x 2 pixels, got {height} x {width}")));
+        }
+        if data.len() != width * height {
+            return Err(Error::invalid(name, format!("{} bytes for {height} x {width}, got {}", width * height, data.len())));
+        }
+        Ok(GrayImage { data, width, height })
+    }
+
+    #[inline]
+    fn at(&self, x: isize, y: isize) -> f32 {
+        // Replicated border, as OpenCV's BORDER_REPLICATE.
+        let xi = x.clamp(0, self.width as isize - 1) as usize;
+        let yi = y.clamp(0, self.height as isize - 1) as usize;
+        self.data[yi * self.width + xi] as f32
+    }
+
+    #[inline]
+    fn bilinear(&self, x: f32, y: f32) -> f32 {
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (xi, yi) = (x0 as isize, y0 as isize);
+        let top = self.at(xi, yi) * (1.0 - fx) + self.at(xi + 1, yi) * fx;
+        let bottom = self.at(xi, yi + 1) * (1.0 - fx) + self.at(xi + 1, yi + 1) * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+}
+
+/// Parameters of [`refine_affine`].
+#[derive(Clone, Copy, Debug)]
+pub struct RefineParams {
+    /// Side of the Lucas-Kanade window (odd, >= 3).
+    pub win: usize,
+    /// Search range around the chained estimate (pixels, >= 2): a track whose estimate
+    /// moves further (in x or y) fails.
+    pub margin: usize,
+    /// Iteration limit and the step (pixels) below which the iteration stops.
+    pub max_iter: usize,
+    pub eps: f32,
+    /// Smallest eigenvalue of the window's gradient matrix per pixel, in (grey levels /
+    /// pixel)² of the normalised template, below which the track fails (a flat patch).
+    pub min_eig: f32,
+}
+
+impl Default for RefineParams {
+    fn default() -> Self {
+        RefineParams { win: 21, margin: 6, max_iter: 30, eps: 0.01, min_eig: 0.01 }
+    }
+}
+
+impl RefineParams {
+    fn validate(&self) -> Result<()> {
+        if self.win < 3 || self.win.is_multiple_of(2) {
+            return Err(Error::invalid("win", format!("an odd integer >= 3, got {}", self.win)));
+        }
+        if self.margin < 2 {
+            return Err(Error::invalid("margin", format!("an integer >= 2, got {}", self.margin)));
+        }
+        if self.max_iter == 0 {
+            return Err(Error::invalid("max_iter", "an integer >= 1, got 0"));
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err(Error::invalid("eps", format!("a finite number > 0, got {}", self.eps)));
+        }
+        if !(self.min_eig.is_finite() && self.min_eig >= 0.0) {
+            return Err(Error::invalid("min_eig", format!("a finite number >= 0, got {}", self.min_eig)));
+        }
+        Ok(())
+    }
+}
+
+const TILE_MEAN: f32 = 128.0;
+const TILE_STD: f32 = 40.0;
+
+/// The template window and its normalised gradients, reused across tracks.
+#[derive(Default)]
+struct Scratch {
+    patch: Vec<f32>,
+    tmpl: Vec<f32>,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+}
+
+/// Mean and standard deviation (floored at 1e-3) of `v`.
+fn mean_std(v: &[f32]) -> (f32, f32) {
+    let n = v.len() as f64;
+    let (s, ss) = v.iter().fold((0.0f64, 0.0f64), |(s, ss), &x| (s + x as f64, ss + (x as f64) * (x as f64)));
+    let m = s / n;
+    (m as f32, ((ss / n - m * m).max(0.0).sqrt() as f32).max(1e-3))
+}
+
+/// One track: `a` its anchor pixel, `ainv` the row-major 2 x 2 map from current-frame
+/// offsets to anchor offsets, `guess` the chained estimate. None when it fails.
+///
+/// Both windows are normalised to mean 128 and standard deviation 40 over the window
+/// itself, the current one at every iteration (the statistics then always cover the same
+/// part of the scene as the template's); the update uses running sums, so the
+/// normalisation costs one pass.
+fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 4], guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<[f64; 2]> {
+    let hw = (p.win / 2) as isize;
+    let e = hw + 1; // one more pixel around the window for the gradients
+    let side = (2 * e + 1) as usize;
+    let (ax, ay) = (a[0] as f32, a[1] as f32);
+    let m = ainv.map(|v| v as f32);
+    sc.patch.clear();
+    for r in -e..=e {
+        let qy = r as f32;
+        for c in -e..=e {
+            let qx = c as f32;
+            sc.patch.push(anchor.bilinear(ax + m[0] * qx + m[1] * qy, ay + m[2] * qx + m[3] * qy));
+        }
+    }
+    let t = |r: isize, c: isize| sc.patch[((r + e) as usize) * side + (c + e) as usize];
+    sc.tmpl.clear();
+    sc.gx.clear();
+    sc.gy.clear();
+    for r in -hw..=hw {
+        for c in -hw..=hw {
+            sc.tmpl.push(t(r, c));
+            sc.gx.push((3.0 * (t(r - 1, c + 1) - t(r - 1, c - 1) + t(r + 1, c + 1) - t(r + 1, c - 1)) + 10.0 * (t(r, c + 1) - t(r, c - 1))) / 32.0);
+            sc.gy.push((3.0 * (t(r + 1, c - 1) - t(r - 1, c - 1) + t(r + 1, c + 1) - t(r - 1, c + 1)) + 10.0 * (t(r + 1, c) - t(r - 1, c))) / 32.0);
+        }
+    }
+    let (mt, sdt) = mean_std(&sc.tmpl);
+    let gain_t = TILE_STD / sdt;
+    let (mut g11, mut g12, mut g22) = (0.0f32, 0.0f32, 0.0f32);
+    let (mut sgx, mut sgy, mut stgx, mut stgy) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    for k in 0..sc.tmpl.len() {
+        let (gx, gy) = (sc.gx[k] * gain_t, sc.gy[k] * gain_t);
+        let tn = (sc.tmpl[k] - mt) * gain_t + TILE_MEAN;
+        sc.gx[k] = gx;
+        sc.gy[k] = gy;
+        g11 += gx * gx;
+        g12 += gx * gy;
+        g22 += gy * gy;
+        sgx += gx;
+        sgy += gy;
+        stgx += tn * gx;
+        stgy += tn * gy;
+    }
+    let wn = sc.tmpl.len() as f32;
+    let det = g11 * g22 - g12 * g12;
+    let min_eig = (g11 + g22 - ((g11 - g22) * (g11 - g22) + 4.0 * g12 * g12).sqrt()) / (2.0 * wn);
+    // The template is finite (8-bit samples), so plain comparisons suffice.
+    if min_eig < p.min_eig || det <= f32::EPSILON * (g11 + g22) * (g11 + g22) {
+        return None;
+    }
+
+    let (w, h) = (current.width as isize, current.height as isize);
+    let (mut px, mut py) = (guess[0], guess[1]);
+    let mut prev = [0.0f64; 2];
+    let margin = p.margin as f64;
+    for it in 0..p.max_iter {
+        let (x0, y0) = (px.floor(), py.floor());
+        let (fx, fy) = ((px - x0) as f32, (py - y0) as f32);
+        let (w00, w01, w10, w11) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy);
+        let (bx, by) = (x0 as isize - hw, y0 as isize - hw);
+        let inside = bx >= 0 && by >= 0 && bx + 2 * hw + 1 < w && by + 2 * hw + 1 < h;
+        let (mut sj, mut sjj) = (0.0f64, 0.0f64);
+        let (mut sjgx, mut sjgy) = (0.0f32, 0.0f32);
+        let mut k = 0;
+        for r in 0..p.win as isize {
+            for c in 0..p.win as isize {
+                let (x, y) = (bx + c, by + r);
+                let j = if inside {
+                    let i = (y as usize) * current.width + x as usize;
+                    let d = current.data;
+                    w00 * d[i] as f32 + w01 * d[i + 1] as f32 + w10 * d[i + current.width] as f32 + w11 * d[i + current.width + 1] as f32
+                } else {
+                    w00 * current.at(x, y) + w01 * current.at(x + 1, y) + w10 * current.at(x, y + 1) + w11 * current.at(x + 1, y + 1)
+                };
+                sj += j as f64;
+                sjj += (j as f64) * (j as f64);
+                sjgx += j * sc.gx[k];
+                sjgy += j * sc.gy[k];
+                k += 1;
+            }
+        }
+        let mj = sj / wn as f64;
+        let sdj = ((sjj / wn as f64 - mj * mj).max(0.0).sqrt() as f32).max(1e-3);
+        let (gj, mj) = (TILE_STD / sdj, mj as f32);
+        // Σ (normalised J − normalised T) ∇T, from the running sums.
+        let b1 = gj * (sjgx - mj * sgx) + TILE_MEAN * sgx - stgx;
+        let b2 = gj * (sjgy - mj * sgy) + TILE_MEAN * sgy - stgy;
+        let d = [(-(g22 * b1 - g12 * b2) / det) as f64, (-(g11 * b2 - g12 * b1) / det) as f64];
+        if !(d[0].is_finite() && d[1].is_finite()) {
+            return None;
+        }
+        px += d[0];
+        py += d[1];
+        if (px - guess[0]).abs() > margin || (py - guess[1]).abs() > margin {
+            return None;
+        }
+        if d[0] * d[0] + d[1] * d[1] <= (p.eps * p.eps) as f64 {
+            break;
+        }
+        // OpenCV's guard against oscillation: a step that undoes the last one is halved.
+        if it > 0 && (d[0] + prev[0]).abs() < 0.01 && (d[1] + prev[1]).abs() < 0.01 {
+            px -= 0.5 * d[0];
+            py -= 0.5 * d[1];
+            break;
+        }
+        prev = d;
+    }
+    Some([px, py])
+}
+
+/// Refines every track (parallel over tracks): `anchor_uv[i]` its pixel in `anchor`,
+/// `ainv[i]` the row-major linear map from offsets in `current` to offsets in `anchor`,
+/// `guess[i]` its chained estimate in `current`. Entry i is None where the track fails: a
+/// non-finite input, a flat patch, or an estimate that leaves the search range.
+pub fn refine_affine(anchor: &GrayImage, current: &GrayImage, anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+    params.validate()?;
+    let n = anchor_uv.len();
+    if ainv.len() != n || guess.len() != n {
+        return Err(Error::invalid("ainv, guess", format!("{n} rows each (one per anchor_uv row), got {} and {}", ainv.len(), guess.len())));
+    }
+    let run = |i: usize, bufs: &mut Scratch| {
+        let ok = anchor_uv[i].iter().chain(&ainv[i]).chain(&guess[i]).all(|v| v.is_finite());
+        if ok {
+            refine_one(anchor, current, anchor_uv[i], ainv[i], guess[i], params, bufs)
+        } else {
+            None
+        }
+    };
+    let init = Scratch::default;
+    // Small batches are not worth the pool's start-up.
+    if n < 64 {
+        let mut bufs = Scratch::default();
+        return Ok((0..n).map(|i| run(i, &mut bufs)).collect());
+    }
+    Ok((0..n).into_par_iter().map_init(init, |bufs, i| run(i, bufs)).collect())
+}
+
+/// Row-major linear part `[a b; c d]` of the motion around each track from `src` (its
+/// anchor pixels) to `dst` (its chained estimates): least squares of `dst_j - dst_i ≈
+/// A (src_j - src_i) + t` over the track's `k` nearest tracks in `src` (itself included).
+/// Identity where there are fewer than 6 tracks, or where the fit is not finite or its
+/// determinant is outside (0.25, 4) (a degenerate or implausible neighbourhood).
+pub fn local_affines(src: &[[f64; 2]], dst: &[[f64; 2]], k: usize) -> Vec<[f64; 4]> {
+    const IDENTITY: [f64; 4] = [1.0, 0.0, 0.0, 1.0];
+    let n = src.len();
+    if n < 6 || dst.len() != n || k < 3 {
+        return vec![IDENTITY; n];
+    }
+    let k = k.min(n);
+    let mut order: Vec<(f64, usize)> = Vec::with_capacity(n);
+    (0..n)
+        .map(|i| {
+            order.clear();
+            order.extend((0..n).map(|j| {
+                let (dx, dy) = (src[j][0] - src[i][0], src[j][1] - src[i][1]);
+                (dx * dx + dy * dy, j)
+            }));
+            order.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+            // Normal equations of [x y 1] -> [u v] (a 3 x 3 system, two right-hand sides),
+            // damped by 1e-6 as a guard against coincident neighbours.
+            let mut m = [[0.0f64; 3]; 3];
+            let mut r = [[0.0f64; 2]; 3];
+            for &(_, j) in &order[..k] {
+                let x = [src[j][0] - src[i][0], src[j][1] - src[i][1], 1.0];
+                let y = [dst[j][0] - dst[i][0], dst[j][1] - dst[i][1]];
+                for a in 0..3 {
+                    for b in 0..3 {
+                        m[a][b] += x[a] * x[b];
+                    }
+                    r[a][0] += x[a] * y[0];
+                    r[a][1] += x[a] * y[1];
+                }
+            }
+            for (a, row) in m.iter_mut().enumerate() {
+                row[a] += 1e-6;
+            }
+            let mat = nalgebra::Matrix3::from_fn(|a, b| m[a][b]);
+            let rhs = nalgebra::Matrix3x2::from_fn(|a, b| r[a][b]);
+            match mat.lu().solve(&rhs) {
+                // sol rows: coefficients of x, y, 1; columns: u, v. A = sol[:2]^T.
+                Some(sol) => {
+                    let a = [sol[(0, 0)], sol[(1, 0)], sol[(0, 1)], sol[(1, 1)]];
+                    let det = a[0] * a[3] - a[1] * a[2];
+                    if a.iter().all(|v| v.is_finite()) && det > 0.25 && det < 4.0 {
+                        a
+                    } else {
+                        IDENTITY
+                    }
+                }
+                None => IDENTITY,
+            }
+        })
+        .collect()
+}
+
+/// The tracks of one frame against all their anchor images: track i has anchor image
+/// `anchors[anchor_of[i]]`, pixel `anchor_uv[i]` there and chained estimate `guess[i]` in
+/// `current`. The local affine motion of each track is fitted over its `neighbours`
+/// nearest tracks of the same anchor image ([`local_affines`]), then each is refined by
+/// [`refine_affine`]'s method. Entry i is None where the track fails.
+pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+    params.validate()?;
+    let n = anchor_uv.len();
+    if anchor_of.len() != n || guess.len() != n {
+        return Err(Error::invalid("anchor_of, guess", format!("{n} rows each (one per anchor_uv row), got {} and {}", anchor_of.len(), guess.len())));
+    }
+    if let Some(i) = anchor_of.iter().position(|&a| a >= anchors.len()) {
+        return Err(Error::invalid("anchor_of", format!("indices in [0, {}); entry {i} is {}", anchors.len(), anchor_of[i])));
+    }
+    if neighbours < 3 {
+        return Err(Error::invalid("neighbours", format!("an integer >= 3, got {neighbours}")));
+    }
+    let mut groups: Vec<Vec<usize>> = vec![Vec::new(); anchors.len()];
+    for (i, &a) in anchor_of.iter().enumerate() {
+        groups[a].push(i);
+    }
+    let mut ainv = vec![[1.0, 0.0, 0.0, 1.0]; n];
+    let fits: Vec<(usize, Vec<[f64; 4]>)> = groups
+        .par_iter()
+        .enumerate()
+        .map(|(g, idx)| {
+            let src: Vec<[f64; 2]> = idx.iter().map(|&i| anchor_uv[i]).collect();
+            let dst: Vec<[f64; 2]> = idx.iter().map(|&i| guess[i]).collect();
+            (g, local_affines(&src, &dst, neighbours))
+        })
+        .collect();
+    for (g, a) in fits {
+        for (&i, m) in groups[g].iter().zip(a) {
+            let det = m[0] * m[3] - m[1] * m[2];
+            ainv[i] = [m[3] / det, -m[1] / det, -m[2] / det, m[0] / det];
+        }
+    }
+    let init = Scratch::default;
+    Ok((0..n)
+        .into_par_iter()
+        .map_init(init, |bufs, i| {
+            if anchor_uv[i].iter().chain(&guess[i]).all(|v| v.is_finite()) {
+                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], ainv[i], guess[i], params, bufs)
+            } else {
+                None
+            }
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth textured image: sum of sinusoids (well-conditioned gradients everywhere).
+    fn texture(w: usize, h: usize, shift: [f64; 2], lin: [f64; 4], gain: f64, offset: f64) -> Vec<u8> {
+        let mut out = vec![0u8; w * h];
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        for y in 0..h {
+            for x in 0..w {
+                // Sample the reference pattern at the pre-image of (x, y) under
+                // x' = c + L (x - c) + shift.
+                let (u, v) = (x as f64 - cx - shift[0], y as f64 - cy - shift[1]);
+                let det = lin[0] * lin[3] - lin[1] * lin[2];
+                let (px, py) = ((lin[3] * u - lin[1] * v) / det, (-lin[2] * u + lin[0] * v) / det);
+                let f = 0.5 + 0.2 * (px * 0.21).sin() * (py * 0.17).cos() + 0.15 * ((px + py) * 0.13).sin()
+                    + 0.1 * (px * 0.07 - py * 0.11).cos();
+                out[y * w + x] = (offset + gain * 255.0 * f).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn recovers_a_known_affine_motion_from_a_drifted_guess() {
+        let (w, h) = (160, 120);
+        let lin = [1.06, 0.05, -0.04, 0.97];
+        let shift = [3.3, -2.6];
+        let a = texture(w, h, [0.0, 0.0], [1.0, 0.0, 0.0, 1.0], 1.0, 0.0);
+        // The current image is also darker and lower in contrast (exposure).
+        let b = texture(w, h, shift, lin, 0.7, 20.0);
+        let (ia, ib) = (GrayImage::new(&a, w, h, "anchor").unwrap(), GrayImage::new(&b, w, h, "current").unwrap());
+        let det = lin[0] * lin[3] - lin[1] * lin[2];
+        let ainv = [lin[3] / det, -lin[1] / det, -lin[2] / det, lin[0] / det];
+        let pts = [[60.0, 50.0], [90.5, 70.25], [75.0, 40.0], [100.0, 60.0]];
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let truth: Vec<[f64; 2]> = pts
+            .iter()
+            .map(|p| {
+                let (u, v) = (p[0] - cx, p[1] - cy);
+                [cx + lin[0] * u + lin[1] * v + shift[0], cy + lin[2] * u + lin[3] * v + shift[1]]
+            })
+            .collect();
+        let guess: Vec<[f64; 2]> = truth.iter().map(|t| [t[0] + 1.7, t[1] - 1.2]).collect();
+        let out = refine_affine(&ia, &ib, &pts, &[ainv; 4], &guess, &RefineParams::default()).unwrap();
+        for (o, t) in out.iter().zip(&truth) {
+            let o = o.expect("refined");
+            let e = ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt();
+            assert!(e < 0.03, "error {e} px at {t:?}");
+        }
+    }
+
+    #[test]
+    fn flat_patches_and_bad_rows_fail_and_bad_parameters_are_errors() {
+        let (w, h) = (64, 64);
+        let flat = vec![100u8; w * h];
+        let img = GrayImage::new(&flat, w, h, "anchor").unwrap();
+        let id = [1.0, 0.0, 0.0, 1.0];
+        let out = refine_affine(&img, &img, &[[30.0, 30.0]], &[id], &[[30.0, 30.0]], &RefineParams::default()).unwrap();
+        assert_eq!(out, vec![None]);
+        let tex = texture(w, h, [0.0, 0.0], id, 1.0, 0.0);
+        let t = GrayImage::new(&tex, w, h, "anchor").unwrap();
+        let out = refine_affine(&t, &t, &[[f64::NAN, 30.0], [30.0, 30.0]], &[id, id], &[[30.0, 30.0], [30.2, 29.9]], &RefineParams::default()).unwrap();
+        assert!(out[0].is_none());
+        let o = out[1].unwrap();
+        assert!((o[0] - 30.0).abs() < 0.02 && (o[1] - 30.0).abs() < 0.02, "{o:?}");
+        assert!(refine_affine(&t, &t, &[[1.0, 1.0]], &[], &[[1.0, 1.0]], &RefineParams::default()).is_err());
+        let even = RefineParams { win: 20, ..RefineParams::default() };
+        assert!(refine_affine(&t, &t, &[], &[], &[], &even).is_err());
+        assert!(GrayImage::new(&tex, w + 1, h, "anchor").is_err());
+    }
+}
