@@ -238,25 +238,25 @@ def test_fast_motion_ate_within_1_percent(fast_seq):
 
 
 def test_bootstrap_rotation_check_refuses_a_wrong_two_view_motion():
-    # init.rotation_ratio (off by default). Measured on this sequence with the affine KLT
-    # anchor refinement: without the check the bootstrap takes frames 0 -> 6, a motion whose
-    # rotation is 4.1 deg off (it claims 4.2 deg of parallax), and the run ends at 9.6 % of
-    # the path; the check refuses it until a pair that does measure parallax.
-    seq = make_sequence(seed=1, num_frames=90, width=320, height=240, motion="slow",
-                        scene="boxes", noise=1.0)
-    frames = [seq[i] for i in range(len(seq))]
-    odo, results, res = _run(seq, frames, frontend__anchor_refine=True,
-                             frontend__anchor_warp="affine", init__rotation_ratio=4.0)
+    # init.rotation_ratio (off by default). fr1/360-rate seed 3, the default (chained) KLT:
+    # without the check the bootstrap takes frames 4 -> 15, a motion whose rotation is
+    # 5.3 deg off; the check refuses it (twice) and takes 24 -> 36, 1.8 deg off (measured in
+    # session 9; the run still ends at 15 % of the path: the check is no cure, hence off).
+    # With the Rust affine refinement the session-8 scenario of this test (slow seed 1) no
+    # longer produces a wrong motion to refuse.
+    seq, frames = _fr360(3)
+
+    def bootstrap_error(res):
+        return _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0])
+
+    _, _, res_off = _run(seq, frames)
+    odo, results, res = _run(seq, frames, init__rotation_ratio=4.0)
     _assert_finite_results(results)
+    assert res_off.stats.get("rotation_refusals", 0) == 0
     assert res.stats["rotation_refusals"] > 0
-    (boot,) = res.stats["bootstraps"]
-    M = seq.ground_truth.matrices
-    G = invert(M[boot["frame"]]) @ M[boot["reference"]]
-    R = from_pose7(np.asarray(boot["pose_21"]))[:3, :3]
-    assert np.degrees(rotation_angle(R @ G[:3, :3].T)) < 1.0
+    assert bootstrap_error(res_off) > 4.0
+    assert bootstrap_error(res) < 0.5 * bootstrap_error(res_off)
     assert res.placed.all()
-    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
-    assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
 
 
 def test_ba_anchor_keyframes_in_the_tracker(slow_seq):

@@ -343,61 +343,51 @@ pub fn to_numpy_bool<'py>(py: Python<'py>, data: Vec<bool>) -> Bound<'py, numpy:
     data.into_pyarray(py)
 }
 
-/// Validates a C-contiguous `(N, width)` uint8 array (N may be 0), e.g. ORB descriptors,
-/// and copies its bytes out. Returns the bytes and N.
-pub fn u8_rows(obj: &Bound<'_, PyAny>, name: &str, width: usize) -> PyResult<(Vec<u8>, usize)> {
+/// A C-contiguous uint8 array of any shape, copied out: its bytes and its shape.
+fn u8_array(obj: &Bound<'_, PyAny>, name: &str, what: &str) -> PyResult<(Vec<u8>, Vec<usize>)> {
     let py = obj.py();
     let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
         let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
-        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of uint8, got {ty}"))
+        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of uint8{what}, got {ty}"))
     })?;
     if !arr.dtype().is_equiv_to(&dtype::<u8>(py)) {
         return Err(PyTypeError::new_err(format!("{name} must have dtype uint8, got {}", arr.dtype())));
     }
+    if !arr.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
+        )));
+    }
     let shape = arr.shape().to_vec();
+    let typed = arr.cast::<PyArrayDyn<u8>>()?;
+    let view = typed.try_readonly()?;
+    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?.to_vec();
+    Ok((data, shape))
+}
+
+/// Validates a C-contiguous `(N, width)` uint8 array (N may be 0), e.g. ORB descriptors,
+/// and copies its bytes out. Returns the bytes and N.
+pub fn u8_rows(obj: &Bound<'_, PyAny>, name: &str, width: usize) -> PyResult<(Vec<u8>, usize)> {
+    let (data, shape) = u8_array(obj, name, "")?;
     if shape.len() != 2 || shape[1] != width {
         return Err(PyValueError::new_err(format!(
             "{name} must have shape (N, {width}), got {}",
             shape_text(&shape)
         )));
     }
-    if !arr.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
-        )));
-    }
-    let typed = arr.cast::<PyArrayDyn<u8>>()?;
-    let view = typed.try_readonly()?;
-    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?.to_vec();
     Ok((data, shape[0]))
 }
 
 /// Validates a C-contiguous 2-D uint8 image (at least 2 x 2) and copies its bytes out.
 /// Returns the bytes, the height and the width.
 pub fn u8_image(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Vec<u8>, usize, usize)> {
-    let py = obj.py();
-    let arr = obj.cast::<PyUntypedArray>().map_err(|_| {
-        let ty = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
-        PyTypeError::new_err(format!("{name} must be a numpy.ndarray of uint8 (a grey image), got {ty}"))
-    })?;
-    if !arr.dtype().is_equiv_to(&dtype::<u8>(py)) {
-        return Err(PyTypeError::new_err(format!("{name} must have dtype uint8, got {}", arr.dtype())));
-    }
-    let shape = arr.shape().to_vec();
+    let (data, shape) = u8_array(obj, name, " (a grey image)")?;
     if shape.len() != 2 || shape[0] < 2 || shape[1] < 2 {
         return Err(PyValueError::new_err(format!(
             "{name} must be a grey image of shape (H, W) with H, W >= 2, got {}",
             shape_text(&shape)
         )));
     }
-    if !arr.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{name} must be C-contiguous; pass numpy.ascontiguousarray({name})"
-        )));
-    }
-    let typed = arr.cast::<PyArrayDyn<u8>>()?;
-    let view = typed.try_readonly()?;
-    let data = view.as_slice().map_err(|e| PyValueError::new_err(format!("{name}: {e}")))?.to_vec();
     Ok((data, shape[0], shape[1]))
 }
 
