@@ -95,8 +95,8 @@ impl RefineParams {
     }
 }
 
-const TILE_MEAN: f32 = 128.0;
-const TILE_STD: f32 = 40.0;
+const NORM_MEAN: f32 = 128.0;
+const NORM_STD: f32 = 40.0;
 
 /// The template window and its normalised gradients, reused across tracks.
 #[derive(Default)]
@@ -148,12 +148,12 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 
         }
     }
     let (mt, sdt) = mean_std(&sc.tmpl);
-    let gain_t = TILE_STD / sdt;
+    let gain_t = NORM_STD / sdt;
     let (mut g11, mut g12, mut g22) = (0.0f32, 0.0f32, 0.0f32);
     let (mut sgx, mut sgy, mut stgx, mut stgy) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
     for k in 0..sc.tmpl.len() {
         let (gx, gy) = (sc.gx[k] * gain_t, sc.gy[k] * gain_t);
-        let tn = (sc.tmpl[k] - mt) * gain_t + TILE_MEAN;
+        let tn = (sc.tmpl[k] - mt) * gain_t + NORM_MEAN;
         sc.gx[k] = gx;
         sc.gy[k] = gy;
         g11 += gx * gx;
@@ -204,10 +204,10 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 
         }
         let mj = sj / wn as f64;
         let sdj = ((sjj / wn as f64 - mj * mj).max(0.0).sqrt() as f32).max(1e-3);
-        let (gj, mj) = (TILE_STD / sdj, mj as f32);
+        let (gj, mj) = (NORM_STD / sdj, mj as f32);
         // Σ (normalised J − normalised T) ∇T, from the running sums.
-        let b1 = gj * (sjgx - mj * sgx) + TILE_MEAN * sgx - stgx;
-        let b2 = gj * (sjgy - mj * sgy) + TILE_MEAN * sgy - stgy;
+        let b1 = gj * (sjgx - mj * sgx) + NORM_MEAN * sgx - stgx;
+        let b2 = gj * (sjgy - mj * sgy) + NORM_MEAN * sgy - stgy;
         let d = [(-(g22 * b1 - g12 * b2) / det) as f64, (-(g11 * b2 - g12 * b1) / det) as f64];
         if !(d[0].is_finite() && d[1].is_finite()) {
             return None;
@@ -231,31 +231,45 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 
     Some([px, py])
 }
 
-/// Refines every track (parallel over tracks): `anchor_uv[i]` its pixel in `anchor`,
-/// `ainv[i]` the row-major linear map from offsets in `current` to offsets in `anchor`,
-/// `guess[i]` its chained estimate in `current`. Entry i is None where the track fails: a
-/// non-finite input, a flat patch, or an estimate that leaves the search range.
-pub fn refine_affine(anchor: &GrayImage, current: &GrayImage, anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&str, usize)], params: &RefineParams) -> Result<()> {
     params.validate()?;
-    let n = anchor_uv.len();
-    if ainv.len() != n || guess.len() != n {
-        return Err(Error::invalid("ainv, guess", format!("{n} rows each (one per anchor_uv row), got {} and {}", ainv.len(), guess.len())));
+    if anchor_of.len() != n {
+        return Err(Error::invalid("anchor_of", format!("{n} rows (one per anchor_uv row), got {}", anchor_of.len())));
     }
-    let run = |i: usize, bufs: &mut Scratch| {
-        let ok = anchor_uv[i].iter().chain(&ainv[i]).chain(&guess[i]).all(|v| v.is_finite());
-        if ok {
-            refine_one(anchor, current, anchor_uv[i], ainv[i], guess[i], params, bufs)
-        } else {
-            None
+    for (name, len) in other {
+        if *len != n {
+            return Err(Error::invalid(*name, format!("{n} rows (one per anchor_uv row), got {len}")));
         }
-    };
-    let init = Scratch::default;
-    // Small batches are not worth the pool's start-up.
-    if n < 64 {
-        let mut bufs = Scratch::default();
-        return Ok((0..n).map(|i| run(i, &mut bufs)).collect());
     }
-    Ok((0..n).into_par_iter().map_init(init, |bufs, i| run(i, bufs)).collect())
+    if let Some(i) = anchor_of.iter().position(|&a| a >= num_anchors) {
+        return Err(Error::invalid("anchor_of", format!("indices in [0, {num_anchors}); entry {i} is {}", anchor_of[i])));
+    }
+    Ok(())
+}
+
+/// The per-track refinement of validated rows, parallel over tracks.
+fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<[f64; 2]>> {
+    (0..anchor_uv.len())
+        .into_par_iter()
+        .map_init(Scratch::default, |scratch, i| {
+            let finite = anchor_uv[i].iter().chain(&ainv[i]).chain(&guess[i]).all(|v| v.is_finite());
+            if finite {
+                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], ainv[i], guess[i], params, scratch)
+            } else {
+                None
+            }
+        })
+        .collect()
+}
+
+/// Refines every track with a given local motion: track i has anchor image
+/// `anchors[anchor_of[i]]`, pixel `anchor_uv[i]` there, `ainv[i]` the row-major linear map
+/// from offsets in `current` to offsets in its anchor, and chained estimate `guess[i]` in
+/// `current`. Entry i is None where the track fails: a non-finite input, a flat patch, or
+/// an estimate that leaves the search range.
+pub fn refine_affine(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+    check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("ainv", ainv.len()), ("guess", guess.len())], params)?;
+    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, ainv, guess, params))
 }
 
 /// Row-major linear part `[a b; c d]` of the motion around each track from `src` (its
@@ -316,20 +330,11 @@ pub fn local_affines(src: &[[f64; 2]], dst: &[[f64; 2]], k: usize) -> Vec<[f64; 
         .collect()
 }
 
-/// The tracks of one frame against all their anchor images: track i has anchor image
-/// `anchors[anchor_of[i]]`, pixel `anchor_uv[i]` there and chained estimate `guess[i]` in
-/// `current`. The local affine motion of each track is fitted over its `neighbours`
-/// nearest tracks of the same anchor image ([`local_affines`]), then each is refined by
-/// [`refine_affine`]'s method. Entry i is None where the track fails.
+/// The tracks of one frame against all their anchor images, as [`refine_affine`], with
+/// the local affine motion of each track fitted over its `neighbours` nearest tracks of the
+/// same anchor image ([`local_affines`]).
 pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
-    params.validate()?;
-    let n = anchor_uv.len();
-    if anchor_of.len() != n || guess.len() != n {
-        return Err(Error::invalid("anchor_of, guess", format!("{n} rows each (one per anchor_uv row), got {} and {}", anchor_of.len(), guess.len())));
-    }
-    if let Some(i) = anchor_of.iter().position(|&a| a >= anchors.len()) {
-        return Err(Error::invalid("anchor_of", format!("indices in [0, {}); entry {i} is {}", anchors.len(), anchor_of[i])));
-    }
+    check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("guess", guess.len())], params)?;
     if neighbours < 3 {
         return Err(Error::invalid("neighbours", format!("an integer >= 3, got {neighbours}")));
     }
@@ -337,33 +342,22 @@ pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[us
     for (i, &a) in anchor_of.iter().enumerate() {
         groups[a].push(i);
     }
-    let mut ainv = vec![[1.0, 0.0, 0.0, 1.0]; n];
-    let fits: Vec<(usize, Vec<[f64; 4]>)> = groups
+    let fits: Vec<Vec<[f64; 4]>> = groups
         .par_iter()
-        .enumerate()
-        .map(|(g, idx)| {
+        .map(|idx| {
             let src: Vec<[f64; 2]> = idx.iter().map(|&i| anchor_uv[i]).collect();
             let dst: Vec<[f64; 2]> = idx.iter().map(|&i| guess[i]).collect();
-            (g, local_affines(&src, &dst, neighbours))
+            local_affines(&src, &dst, neighbours)
         })
         .collect();
-    for (g, a) in fits {
-        for (&i, m) in groups[g].iter().zip(a) {
+    let mut ainv = vec![[1.0, 0.0, 0.0, 1.0]; anchor_uv.len()];
+    for (idx, fit) in groups.iter().zip(fits) {
+        for (&i, m) in idx.iter().zip(fit) {
             let det = m[0] * m[3] - m[1] * m[2];
             ainv[i] = [m[3] / det, -m[1] / det, -m[2] / det, m[0] / det];
         }
     }
-    let init = Scratch::default;
-    Ok((0..n)
-        .into_par_iter()
-        .map_init(init, |bufs, i| {
-            if anchor_uv[i].iter().chain(&guess[i]).all(|v| v.is_finite()) {
-                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], ainv[i], guess[i], params, bufs)
-            } else {
-                None
-            }
-        })
-        .collect())
+    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, &ainv, guess, params))
 }
 
 #[cfg(test)]
@@ -410,7 +404,7 @@ mod tests {
             })
             .collect();
         let guess: Vec<[f64; 2]> = truth.iter().map(|t| [t[0] + 1.7, t[1] - 1.2]).collect();
-        let out = refine_affine(&ia, &ib, &pts, &[ainv; 4], &guess, &RefineParams::default()).unwrap();
+        let out = refine_affine(&[ia], &ib, &[0; 4], &pts, &[ainv; 4], &guess, &RefineParams::default()).unwrap();
         for (o, t) in out.iter().zip(&truth) {
             let o = o.expect("refined");
             let e = ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt();
@@ -424,17 +418,17 @@ mod tests {
         let flat = vec![100u8; w * h];
         let img = GrayImage::new(&flat, w, h, "anchor").unwrap();
         let id = [1.0, 0.0, 0.0, 1.0];
-        let out = refine_affine(&img, &img, &[[30.0, 30.0]], &[id], &[[30.0, 30.0]], &RefineParams::default()).unwrap();
+        let out = refine_affine(&[img], &img, &[0], &[[30.0, 30.0]], &[id], &[[30.0, 30.0]], &RefineParams::default()).unwrap();
         assert_eq!(out, vec![None]);
         let tex = texture(w, h, [0.0, 0.0], id, 1.0, 0.0);
         let t = GrayImage::new(&tex, w, h, "anchor").unwrap();
-        let out = refine_affine(&t, &t, &[[f64::NAN, 30.0], [30.0, 30.0]], &[id, id], &[[30.0, 30.0], [30.2, 29.9]], &RefineParams::default()).unwrap();
+        let out = refine_affine(&[t], &t, &[0, 0], &[[f64::NAN, 30.0], [30.0, 30.0]], &[id, id], &[[30.0, 30.0], [30.2, 29.9]], &RefineParams::default()).unwrap();
         assert!(out[0].is_none());
         let o = out[1].unwrap();
         assert!((o[0] - 30.0).abs() < 0.02 && (o[1] - 30.0).abs() < 0.02, "{o:?}");
-        assert!(refine_affine(&t, &t, &[[1.0, 1.0]], &[], &[[1.0, 1.0]], &RefineParams::default()).is_err());
+        assert!(refine_affine(&[t], &t, &[0], &[[1.0, 1.0]], &[], &[[1.0, 1.0]], &RefineParams::default()).is_err());
         let even = RefineParams { win: 20, ..RefineParams::default() };
-        assert!(refine_affine(&t, &t, &[], &[], &[], &even).is_err());
+        assert!(refine_affine(&[t], &t, &[], &[], &[], &[], &even).is_err());
         assert!(GrayImage::new(&tex, w + 1, h, "anchor").is_err());
     }
 }

@@ -824,14 +824,14 @@ class Odometry:
         # Past ``init.planar_decision_deg`` of parallax the better candidate is taken even
         # when it does not clearly win: waiting longer loses the reference's tracks.
         decide = 0 < ic.planar_decision_deg <= tv.parallax_deg
-        if decide and np.isfinite(best) and ic.planar_decision_frames > 1:
-            # ...but only once the same motion (translation direction within 20 deg) has
-            # won that many frames in a row: a single frame's win is often a glitch.
-            t_dir = cands[order[0]][0][:3, 3] / max(np.linalg.norm(cands[order[0]][0][:3, 3]),
-                                                    1e-12)
-            last = ref.get("planar_winner")
-            streak = last[1] + 1 if last is not None and float(t_dir @ last[0]) > np.cos(
-                np.radians(20.0)) else 1
+        if decide and np.isfinite(best):
+            # ...but only once the same motion (unit translation direction within 20 deg)
+            # has won ``init.planar_decision_frames`` frames in a row: one frame's win is
+            # often a glitch.
+            t_dir = cands[order[0]][0][:3, 3]
+            last_dir, last_streak = ref.get("planar_winner", (None, 0))
+            same = last_dir is not None and float(t_dir @ last_dir) > np.cos(np.radians(20.0))
+            streak = last_streak + 1 if same else 1
             ref["planar_winner"] = (t_dir, streak)
             decide = streak >= ic.planar_decision_frames
         if not np.isfinite(best) or not (second > 2.0 * best + 1e-3 or decide):

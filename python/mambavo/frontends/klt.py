@@ -255,18 +255,13 @@ class KLTMatcher:
         idx = np.nonzero(ok)[0]
         if len(idx) == 0:
             return out, ok
-        keys = np.unique(self._anchor[idx])
-        have = np.array([int(k) in self._anchors for k in keys])
-        keys = keys[have]
-        idx = idx[np.isin(self._anchor[idx], keys)]
-        if len(idx) == 0:
-            return out, ok
-        images = [self._anchors[int(k)] for k in keys]
+        # Every live track's anchor image is kept (accept() drops only unused ones).
+        keys, anchor_of = np.unique(self._anchor[idx], return_inverse=True)
         res, good = _core._klt_refine_affine(
-            images, np.ascontiguousarray(gray),
-            np.searchsorted(keys, self._anchor[idx]).astype(np.int64),
-            self._anchor_uv[idx].astype(np.float64), uv[idx].astype(np.float64),
-            neighbours=self.cfg.anchor_neighbours, win=self.cfg.win_size, margin=6)
+            [self._anchors[int(k)] for k in keys], np.ascontiguousarray(gray),
+            anchor_of.astype(np.int64), self._anchor_uv[idx].astype(np.float64),
+            uv[idx].astype(np.float64), neighbours=self.cfg.anchor_neighbours,
+            win=self.cfg.win_size)
         d = np.linalg.norm(res - uv[idx], axis=1)
         good &= d < self.cfg.anchor_tolerance_px
         out[idx[good]] = res[good].astype(np.float32)
