@@ -83,6 +83,60 @@ def test_returned_jacobians_match_finite_differences():
         assert np.abs(col[sel] - j.d_point[sel, :, 0]).max() < 1e-5
 
 
+def _slid_along(targets, rng, slide_px):
+    """Targets moved by ``slide_px`` along a random direction each, and the informations
+    that know it: full along the normal n, 1e-6 along the slide t (Ω = n nᵀ + 1e-6 t tᵀ)."""
+    ang = rng.uniform(0, np.pi, len(targets))
+    t = np.c_[np.cos(ang), np.sin(ang)]
+    n = np.c_[-t[:, 1], t[:, 0]]
+    eps = 1e-6
+    w = np.c_[n[:, 0] ** 2 + eps * t[:, 0] ** 2, n[:, 1] ** 2 + eps * t[:, 1] ** 2]
+    w_xy = n[:, 0] * n[:, 1] + eps * t[:, 0] * t[:, 1]
+    return targets + slide_px * t, w, w_xy
+
+
+def test_full_information_ignores_errors_along_its_weak_axis():
+    # Each target slid up to 4 px along its own direction (a KLT track sliding along an
+    # edge): with the full informations the window is recovered as if the data were exact;
+    # with the diagonal part of the same informations it is not.
+    gt, start = window_problem(6, 24, noise_px=0.0, seed=11)
+    rng = np.random.default_rng(0)
+    kw = start.kwargs()
+    slide = rng.uniform(-4, 4, (len(kw["targets"]), 1))
+    kw["targets"], w, w_xy = _slid_along(kw["targets"], rng, slide)
+    full = bundle_adjust(**{**kw, "weights": w}, weights_xy=w_xy, max_iterations=60,
+                         function_tolerance=0.0, step_tolerance=1e-14)
+    rot, trans = pose_error(full.poses_cw, gt.poses_cw)
+    assert rot < 1e-5 and trans < 1e-4, (rot, trans)
+    assert np.abs(full.inverse_depth / gt.inverse_depth - 1).max() < 1e-3
+    diag = bundle_adjust(**{**kw, "weights": w}, max_iterations=60)
+    assert pose_error(diag.poses_cw, gt.poses_cw)[1] > 100 * trans
+    # w_xy = 0 is the diagonal information exactly.
+    zero = bundle_adjust(**{**kw, "weights": w}, weights_xy=np.zeros(len(w)), max_iterations=60)
+    assert np.array_equal(zero.poses_cw, diag.poses_cw)
+
+
+@pytest.mark.parametrize("w_xy,fragment", [
+    (2.0, "positive-definite"),          # w_xy^2 > w_x w_y
+    (float("nan"), "weights_xy must be finite"),
+    ("short", "weights_xy must have"),
+    ("jacobians", "return_jacobians is not available with weights_xy"),
+])
+def test_full_information_bad_input(w_xy, fragment):
+    _, start = window_problem(4, 5, seed=7)
+    kw = start.kwargs()
+    n = len(kw["targets"])
+    xy = np.zeros(n)
+    if w_xy == "short":
+        xy = xy[:-1]
+    elif w_xy == "jacobians":
+        kw["return_jacobians"] = True
+    else:
+        xy[3] = w_xy
+    with pytest.raises(ValueError, match=fragment):
+        bundle_adjust(**kw, weights_xy=xy)
+
+
 @pytest.mark.parametrize(
     "change,fragment,exc",
     [

@@ -8,7 +8,7 @@ import pytest
 from mambavo.config import Config
 from mambavo.data.synthetic import make_sequence
 from mambavo.frontends import make_matcher
-from mambavo.frontends.base import MotionHint
+from mambavo.frontends.base import MotionHint, Observations
 from mambavo.vo_geometry import invert, project
 
 
@@ -120,3 +120,73 @@ def test_rust_anchor_refinement_recovers_a_shifted_patch_and_validates_its_input
         bad = guess.copy()
         bad[0, 0] = np.nan
         _core._klt_refine_affine([img], cur, idx, anchor_uv, bad)
+
+
+# --- structure-tensor information (frontend.structure_ratio) -------------------------------
+def _edge_image(angle_deg: float, size: int = 81) -> np.ndarray:
+    """A blurred straight step edge through the centre; its normal at ``angle_deg``."""
+    import cv2
+
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64) - size // 2
+    a = np.radians(angle_deg)
+    img = np.where(np.cos(a) * xx + np.sin(a) * yy > 0, 200.0, 40.0)
+    return cv2.GaussianBlur(img.astype(np.uint8), (0, 0), 1.0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 30.0, 90.0, 135.0])
+def test_structure_information_is_sure_across_an_edge_and_unsure_along_it(angle):
+    from mambavo.frontends.base import structure_information
+
+    img = _edge_image(angle)
+    (ixx, iyy, ixy), = structure_information(img, np.array([[40.0, 40.0]]), 21, 4.0)
+    info = np.array([[ixx, ixy], [ixy, iyy]])
+    a = np.radians(angle)
+    normal, along = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    assert normal @ info @ normal > 0.99
+    assert 0.01 - 1e-9 <= along @ info @ along < 0.05   # 0.01: the floor
+    assert np.linalg.det(info) > 0
+
+
+def test_structure_information_of_corners_and_flat_patches_is_isotropic():
+    from mambavo.frontends.base import structure_information
+
+    board = np.kron((np.indices((8, 8)).sum(axis=0) % 2) * 160 + 40,
+                    np.ones((10, 10))).astype(np.uint8)
+    flat = np.full((80, 80), 90, np.uint8)
+    uv = np.array([[40.0, 40.0]])
+    assert np.allclose(structure_information(board, uv, 21, 4.0), [[1.0, 1.0, 0.0]], atol=1e-6)
+    assert np.allclose(structure_information(flat, uv, 21, 4.0), [[1.0, 1.0, 0.0]])
+    # A larger ratio keeps more of the weak axis (a rasterised slanted edge has some).
+    along = np.array([-np.sin(np.radians(10.0)), np.cos(np.radians(10.0))])
+    weak = []
+    for ratio in (4.0, 40.0):
+        (ixx, iyy, ixy), = structure_information(_edge_image(10.0), uv, 21, ratio)
+        weak.append(along @ np.array([[ixx, ixy], [ixy, iyy]]) @ along)
+    assert weak[1] > 5 * weak[0]
+
+
+def test_klt_observations_carry_the_structure_information():
+    seq = make_sequence(seed=0, num_frames=3, width=160, height=120, motion="slow",
+                        scene="boxes", noise=1.0)
+    import cv2
+
+    grays = [cv2.cvtColor(seq[i].image, cv2.COLOR_RGB2GRAY) for i in range(3)]
+    iso = make_matcher(Config.from_preset("default").frontend)
+    aniso = make_matcher(Config.from_preset("default", frontend__structure_ratio=4.0).frontend)
+    for m in (iso, aniso):
+        m.track(grays[0])
+        m.accept()
+        new = m.make_keyframe()
+        obs = m.track(grays[1])
+        assert len(obs) > 20
+        if m is iso:
+            assert new.information is None and obs.information is None
+        else:
+            assert new.information.shape == (len(new), 3)
+            assert obs.information.shape == (len(obs), 3)
+            det = obs.information[:, 0] * obs.information[:, 1] - obs.information[:, 2] ** 2
+            assert np.all(det > 0) and np.any(obs.information[:, 1] < 0.5)
+            both = Observations.concat(obs, new.subset(np.arange(len(new)) < 5))
+            assert both.information.shape == (len(obs) + 5, 3)
+    with pytest.raises(ValueError, match="information"):
+        Observations(np.zeros(2, np.int64), np.zeros((2, 2)), np.ones(2), np.zeros((3, 3)))

@@ -84,6 +84,8 @@ def test_presets_and_overrides():
     dict(init__planar_decision_frames=0),
     dict(ba__anchor_keyframes=-1), dict(ba__n_fixed_anchored=3), dict(ba__anchor_keyframes=1.5),
     dict(init__rotation_ratio=-1.0), dict(init__rotation_refusals=1.5),
+    dict(init__consistency_deg=-5.0), dict(init__consistency_refusals=2.5),
+    dict(frontend__structure_ratio=-1.0),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
@@ -213,6 +215,25 @@ def _accuracy(seq, frames, **overrides):
     return res, a.rmse / seq.ground_truth.path_length
 
 
+def test_structure_information_reaches_the_window_ba(slow_seq, monkeypatch):
+    # frontend.structure_ratio: each KLT observation's 2x2 information goes to the window BA
+    # as weights + weights_xy (the full-information path of the solver).
+    import mambavo.solvers as solvers
+
+    calls = []
+    real = solvers.bundle_adjust
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs.get("weights_xy") is not None)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(solvers, "bundle_adjust", spy)
+    res, rel = _accuracy(*slow_seq, frontend__structure_ratio=4.0)
+    assert calls and all(calls)
+    assert res.placed.all()
+    assert rel <= 0.01, f"ATE {100 * rel:.2f} % of the path"
+
+
 def test_slow_motion_ate_within_1_percent(slow_seq):
     res, rel = _accuracy(*slow_seq)
     assert res.placed.all()
@@ -338,6 +359,36 @@ def test_planar_decision_waits_for_the_same_winner_three_frames_in_a_row():
     assert rel <= 0.015 and rel < 0.2 * rel_first, (rel, rel_first)
 
 
+def _bootstrap_centre_error_deg(seq, boot):
+    """Angle between the bootstrap's camera-centre direction and the ground truth's."""
+    M = seq.ground_truth.matrices
+    G = invert(M[boot["frame"]]) @ M[boot["reference"]]
+    T = from_pose7(np.asarray(boot["pose_21"]))
+    c, c_gt = -T[:3, :3].T @ T[:3, 3], -G[:3, :3].T @ G[:3, 3]
+    cos = c @ c_gt / (np.linalg.norm(c) * np.linalg.norm(c_gt))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def test_bootstrap_waits_while_the_two_view_motion_jumps():
+    # fr1/360-rate seed 4, anchored preset: frames 11-16 give two-view motions to frame 10
+    # within 1-10 deg of the true direction, below the parallax threshold; frame 17 crosses
+    # it with a motion 88 deg off (rotation 2 deg off). Taking it costs the first 36 frames
+    # (measured ATE 5.04 %); refusing motions that disagree with the previous frame's by
+    # more than init.consistency_deg (15) waits for a consistent one (measured 1.03 %).
+    seq, frames = _fr360(4)
+    _, _, off = _run(seq, frames, preset="anchored", init__consistency_deg=0.0)
+    assert _bootstrap_centre_error_deg(seq, off.stats["bootstraps"][0]) > 45.0
+    odo, results, res = _run(seq, frames, preset="anchored")
+    _assert_finite_results(results)
+    assert res.stats["consistency_refusals"] >= 1
+    assert _bootstrap_centre_error_deg(seq, res.stats["bootstraps"][0]) < 15.0
+    assert res.placed.all()
+    L = seq.ground_truth.path_length
+    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / L
+    rel_off = ate(seq.ground_truth, off.trajectory, align="sim3").rmse / L
+    assert rel <= 0.015 and rel < 0.4 * rel_off, (rel, rel_off)
+
+
 def test_backward_placement_turns_frames_that_see_no_points():
     # fr1/360-rate seed 8, anchored preset: the map starts at frame 17 and frames 0-16 share
     # under 10 map points each; placed by a rotation-only fit to the frame after them and
@@ -353,8 +404,8 @@ def test_backward_placement_turns_frames_that_see_no_points():
 
 
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
-                          "monocular tracker measured ATE 9.4 % of the path on this sequence "
-                          "(session 8, OpenCV 5.1; 7-26 % on seeds 0-6 before); a track sees "
+                          "monocular tracker measured ATE 9.95 % of the path on this sequence "
+                          "(session 10, OpenCV 5.1; 9.4 % in session 8); a track sees "
                           "only "
                           "~2.3 px of translation parallax against ~0.5 px of KLT error; "
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "

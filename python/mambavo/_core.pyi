@@ -88,6 +88,7 @@ def bundle_adjust(
     linear_solver: str = "auto",
     return_jacobians: bool = False,
     chord_threshold: float = 1e-2,
+    weights_xy: F64 | None = None,
 ) -> dict:
     """Levenberg–Marquardt BA; see `mambavo.solvers.bundle_adjust` for the documented API.
     Returns poses_cw, inverse_depth or points, residuals, active, robust_weight,

@@ -96,6 +96,11 @@ class FrontendConfig:
     border: int = 8
     #: Refine new corners to sub-pixel accuracy (cv2.cornerSubPix).
     subpixel: bool = True
+    #: KLT: give each observation the 2x2 information of its patch's structure tensor
+    #: over the tracking window (``frontends.base.structure_information``): the weak axis
+    #: (along an edge, where a track slides) gets ``structure_ratio * lambda_min /
+    #: lambda_max`` of the strong axis's, at most 1. 0: isotropic information.
+    structure_ratio: float = 0.0
     #: ``learned``: checkpoint path ("" = the shipped ``mambavo/weights/default.pt``),
     #: network preset (``mambavo.nets.config``) and torch device ("cpu", "cuda:0", ...).
     weights: str = ""
@@ -115,7 +120,7 @@ class FrontendConfig:
                "'none' or 'affine'", self.anchor_warp)
         _check(self.anchor_neighbours >= 3, "frontend.anchor_neighbours", "an integer >= 3",
                self.anchor_neighbours)
-        _non_negative(self, "pyramid_levels", "border")
+        _non_negative(self, "pyramid_levels", "border", "structure_ratio")
         _check(self.win_size % 2 == 1 and self.win_size >= 5, "frontend.win_size",
                "an odd integer >= 5", self.win_size)
         _check(0 < self.ratio <= 1, "frontend.ratio", "a number in (0, 1]", self.ratio)
@@ -162,14 +167,22 @@ class InitConfig:
     planar_decision_deg: float = 0.0
     #: Frames in a row that the same candidate must win past ``planar_decision_deg``.
     planar_decision_frames: int = 1
+    #: A two-view motion is refused while the direction of its camera centre differs by
+    #: more than this (degrees) from the previous frame's two-view motion to the same
+    #: reference, for at most ``consistency_refusals`` frames per reference: near the
+    #: parallax threshold, noise can make the solver jump to a wrong motion (the
+    #: rotation-translation ambiguity of small baselines) for one frame, while a real
+    #: motion changes direction smoothly. 0 (default) turns the check off.
+    consistency_deg: float = 15.0
+    consistency_refusals: int = 10
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
         _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",
-                      "planar_decision_deg")
-        _integers(self, "rotation_refusals", "planar_decision_frames")
+                      "planar_decision_deg", "consistency_deg", "consistency_refusals")
+        _integers(self, "rotation_refusals", "planar_decision_frames", "consistency_refusals")
         _positive(self, "planar_decision_frames")
 
 

@@ -47,6 +47,9 @@ class Keyframe:
     weights: np.ndarray        # (N,)
     slots: np.ndarray          # (N,) point slot per observation (-1: dropped outlier)
     depth: Optional[np.ndarray] = None   # (N,) depth input at the observations (NaN: none)
+    #: (N, 3) ``[i_xx, i_yy, i_xy]``: shape of each observation's 2x2 information (None:
+    #: isotropic); ``Observations.information``.
+    information: Optional[np.ndarray] = None
 
     def lookup(self, ids: np.ndarray) -> np.ndarray:
         """Index in this keyframe's observations of each id (-1: not observed)."""
@@ -281,7 +284,8 @@ class PointFrameGraph:
             self._index_dirty = True
         kf = Keyframe(frame, float(timestamp), orthonormalise(T_cw), obs.ids.copy(),
                       obs.uv.copy(), obs.weights.copy(), slots,
-                      None if depths is None else np.asarray(depths, np.float64))
+                      None if depths is None else np.asarray(depths, np.float64),
+                      None if obs.information is None else obs.information.copy())
         self.keyframes[frame] = kf
         self.history[frame] = KeyframeRecord(frame, float(timestamp), kf.T_cw, True,
                                              self.segment)
@@ -546,12 +550,14 @@ class PointFrameGraph:
         frames = [f for f, _, _ in per_frame]
         n_anchors = sum(1 for f in frames if f not in self.keyframes)
         fidx = {f: i for i, f in enumerate(frames)}
-        e_pt, e_fr, e_uv, e_w, e_kf, e_obs = [], [], [], [], [], []
+        e_pt, e_fr, e_uv, e_w, e_kf, e_obs, e_info = [], [], [], [], [], [], []
         for f, kf, j in per_frame:
             e_pt.append(kf.slots[j])
             e_fr.append(np.full(len(j), fidx[f], np.int64))
             e_uv.append(kf.uv[j])
             e_w.append(kf.weights[j])
+            e_info.append(np.tile([1.0, 1.0, 0.0], (len(j), 1)) if kf.information is None
+                          else kf.information[j])
             e_kf.append(np.full(len(j), f, np.int64))
             e_obs.append(j)
         e_pt = np.concatenate(e_pt) if e_pt else np.zeros(0, np.int64)
@@ -559,11 +565,12 @@ class PointFrameGraph:
             return None
         e_fr, e_uv, e_w = np.concatenate(e_fr), np.concatenate(e_uv), np.concatenate(e_w)
         e_kf, e_obs = np.concatenate(e_kf), np.concatenate(e_obs)
+        e_info = np.concatenate(e_info)
         pts = np.unique(e_pt)
         pidx = np.full(n, -1, np.int64)
         pidx[pts] = np.arange(len(pts))
         return dict(frames=frames, fidx=fidx, pts=pts, e_pt=pidx[e_pt], e_slot=e_pt,
-                    e_fr=e_fr, e_uv=e_uv, e_w=e_w, e_kf=e_kf, e_obs=e_obs,
+                    e_fr=e_fr, e_uv=e_uv, e_w=e_w, e_kf=e_kf, e_obs=e_obs, e_info=e_info,
                     n_anchors=n_anchors)
 
     def bundle_adjust(self, *, iterations: int = 6, huber_px: float = 1.5, n_fixed: int = 2,
@@ -597,7 +604,11 @@ class PointFrameGraph:
         ew = prob["e_w"].copy()
         if immature_weight != 1.0:
             ew[~self.mature[prob["e_slot"]]] *= immature_weight
-        w = np.repeat(ew[:, None], 2, axis=1)
+        info = prob["e_info"]
+        w = ew[:, None] * info[:, :2]
+        full = {}
+        if np.any(info[:, 2] != 0):
+            full = dict(weights_xy=ew * info[:, 2])
         prior = {}
         if depth_sigma > 0:
             rho0 = self.depth_prior[pts]
@@ -610,7 +621,7 @@ class PointFrameGraph:
             res = bundle_adjust(poses, self.K, prob["e_pt"], prob["e_fr"], prob["e_uv"], w,
                                 n_fixed=nfix, huber=float(huber_px),
                                 inverse_depth=self.inv_depth[pts], point_hosts=hosts,
-                                host_pixels=self.host_uv[pts], **prior,
+                                host_pixels=self.host_uv[pts], **prior, **full,
                                 max_iterations=int(iterations),
                                 min_depth=1e-6, max_residual=64.0,
                                 chord_threshold=float(chord_threshold))
@@ -626,8 +637,11 @@ class PointFrameGraph:
         self._world_dirty = True
         if min_parallax_deg is not None:
             self._update_maturity(prob, pts, min_parallax_deg)
-        # Prune: edges with large residuals, points behind their host or never seen again.
-        r = np.linalg.norm(res.residuals, axis=1)
+        # Prune: edges with large residuals (in the information's metric: a track that slid
+        # along an edge is not an outlier), points behind their host or never seen again.
+        rx, ry = res.residuals[:, 0], res.residuals[:, 1]
+        r = np.sqrt(np.maximum(info[:, 0] * rx * rx + info[:, 1] * ry * ry
+                               + 2.0 * info[:, 2] * rx * ry, 0.0))
         bad_edge = ~(r <= outlier_px) | ~res.active.astype(bool)
         removed_edges = int(bad_edge.sum())
         if removed_edges:

@@ -414,7 +414,7 @@ class Odometry:
         uv[sel] = uv_t
         # Weight 0 = the GMM rejects the match; keep it positive (the BA's information).
         weights[sel] = weights[sel] * np.clip(w, 1e-3, 1.0)
-        return Observations(obs.ids, uv, weights)
+        return Observations(obs.ids, uv, weights, obs.information)
 
     def _keyframe_to_loop_closer(self, kf, X: np.ndarray) -> None:
         """``graph.on_evict``: a keyframe left the window (its pose is final): queue it."""
@@ -767,6 +767,8 @@ class Odometry:
                 ref["rotation_refusals"] = refused + 1
                 self._stats["rotation_refusals"] = self._stats.get("rotation_refusals", 0) + 1
                 tv = replace(tv, ok=False)
+        if ic.consistency_deg > 0:
+            tv = self._check_consistency(ref, tv)
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)
@@ -781,6 +783,31 @@ class Odometry:
             return self._result(rec, self._predict(rec.index), False, INITIALISING, 0, False,
                                 f"waiting for parallax ({tv.parallax_deg:.2f} deg)")
         return self._bootstrap(rec, gray, colour, dmap, obs, j, common, tv)
+
+    def _check_consistency(self, ref, tv: TwoViewOutcome) -> TwoViewOutcome:
+        """Refuses an accepted two-view motion whose camera-centre direction disagrees by
+        more than ``init.consistency_deg`` with the previous frame's two-view motion to the
+        same reference (``init.consistency_refusals`` times at most per reference). The
+        previous frame's motion counts whether or not it had the parallax to initialise."""
+        ic = self.config.init
+        centre = None
+        if tv.status == "success" and tv.T_21 is not None and np.all(np.isfinite(tv.T_21)):
+            c = -tv.T_21[:3, :3].T @ tv.T_21[:3, 3]
+            n = float(np.linalg.norm(c))
+            centre = c / n if n > 0 else None
+        last, ref["last_centre"] = ref.get("last_centre"), centre
+        if not tv.ok or centre is None:
+            return tv
+        refused = ref.get("consistency_refusals", 0)
+        # The first frame after the reference has nothing to compare with: it reaches the
+        # parallax threshold only under fast motion, where the pair is well conditioned.
+        agree = last is None or float(np.degrees(np.arccos(
+            np.clip(centre @ last, -1.0, 1.0)))) <= ic.consistency_deg
+        if agree or refused >= ic.consistency_refusals:
+            return tv
+        ref["consistency_refusals"] = refused + 1
+        self._stats["consistency_refusals"] = self._stats.get("consistency_refusals", 0) + 1
+        return replace(tv, ok=False)
 
     def _disambiguate(self, ref, obs: Observations, j: np.ndarray, common: np.ndarray,
                       tv: TwoViewOutcome) -> TwoViewOutcome:

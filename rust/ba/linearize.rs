@@ -45,6 +45,9 @@ fn huber(s: f64, delta: f64) -> (f64, f64) {
 ///    pixel;
 /// 2. an inverse-depth edge observed in its own host frame (it carries no information);
 /// 3. the residual norm exceeds `max_residual`.
+///
+/// An edge with a full information (`Edge::sqrt_info` = L) is returned whitened: residual
+/// L r, Jacobians L J and unit information weights.
 pub fn linearize_edge(
     problem_poses: &[SE3],
     problem: &Problem,
@@ -109,11 +112,23 @@ pub fn linearize_edge(
         lin.residual = if finite { lin.residual } else { Vector2::zeros() };
         return lin;
     }
-    let s = e.weight.x * lin.residual.x.powi(2) + e.weight.y * lin.residual.y.powi(2);
+    if let Some(l) = e.sqrt_info {
+        // Full information: the whitened edge (L r, L J) with unit weights.
+        let d = if matches!(points, Points::World(_)) { 3 } else { 1 };
+        lin.residual = l * lin.residual;
+        lin.d_target = l * lin.d_target;
+        for c in 0..d {
+            let (j0, j1) = (lin.d_point[c], lin.d_point[d + c]);
+            lin.d_point[c] = l[(0, 0)] * j0 + l[(0, 1)] * j1;
+            lin.d_point[d + c] = l[(1, 0)] * j0 + l[(1, 1)] * j1;
+        }
+    }
+    let w = if e.sqrt_info.is_some() { Vector2::new(1.0, 1.0) } else { e.weight };
+    let s = w.x * lin.residual.x.powi(2) + w.y * lin.residual.y.powi(2);
     let (rho_s, drho) = huber(s, e.huber);
     lin.active = true;
     lin.robust = drho;
-    lin.w = e.weight * drho;
+    lin.w = w * drho;
     lin.cost = 0.5 * rho_s;
     lin
 }

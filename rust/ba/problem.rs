@@ -3,7 +3,7 @@
 use crate::camera::Pinhole;
 use crate::error::{Error, Result};
 use crate::lie::SE3;
-use nalgebra::{Vector2, Vector3};
+use nalgebra::{Matrix2, Vector2, Vector3};
 
 /// The unknown points, in one of two parameterisations.
 #[derive(Clone, Debug)]
@@ -35,6 +35,9 @@ pub struct Edge {
     pub frame: usize,
     pub target: Vector2<f64>,
     pub weight: Vector2<f64>,
+    /// A full 2×2 information Ω = LᵀL instead of the diagonal `weight`: its upper Cholesky
+    /// factor L, which whitens the residual (r → L r). `None`: the diagonal `weight`.
+    pub sqrt_info: Option<Matrix2<f64>>,
     /// Huber threshold on the whitened residual norm; `f64::INFINITY` for plain least squares.
     pub huber: f64,
 }

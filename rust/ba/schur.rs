@@ -590,7 +590,11 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
                     act_out[i] = false;
                     continue;
                 }
-                let s = edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y;
+                let whitened = edge.sqrt_info.map(|l| l * residual);
+                let s = match whitened {
+                    Some(rw) => rw.norm_squared(),
+                    None => edge.weight.x * residual.x * residual.x + edge.weight.y * residual.y * residual.y,
+                };
                 let (rho_s, drho) = huber(s, edge.huber);
                 res_out[i] = residual;
                 rob_out[i] = drho;
@@ -600,12 +604,6 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
                 let (w0, w1) = (edge.weight.x * drho, edge.weight.y * drho);
 
                 let jt = pose_jacobian(kt, &pc, scale);
-                let (a, gg) = &mut pairs[er.pair as usize];
-                let j0 = jt.row(0).transpose();
-                let j1 = jt.row(1).transpose();
-                *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
-                // dπ/dP = [[fx/z, 0, −fx x/z], [0, fy/z, −fy y/z]]: its zeros are skipped (here,
-                // in A and in J_tᵀ W J_p), as `pose_jacobian`'s: J_t(0, 1) = J_t(1, 0) = 0.
                 let (d00, d02, d11, d12) = (kt.fx * iz, -kt.fx * xn * iz, kt.fy * iz, -kt.fy * yn * iz);
                 let jp: SMatrix<f64, 2, D> = if D == 1 {
                     let t = &rp.translation;
@@ -614,6 +612,41 @@ fn linearize_chunk<const D: usize, const FULL: bool>(
                     let m = &rp.rotation;
                     SMatrix::from_fn(|r, cc| if r == 0 { d00 * m[(0, cc)] + d02 * m[(2, cc)] } else { d11 * m[(1, cc)] + d12 * m[(2, cc)] })
                 };
+                if let (Some(l), Some(rw)) = (edge.sqrt_info, whitened) {
+                    // Full information: the whitened Jacobians are dense, so the zeros the
+                    // diagonal path skips are not there.
+                    let (jtw, jpw) = (l * jt, l * jp);
+                    let (a, gg) = &mut pairs[er.pair as usize];
+                    *gg += jtw.transpose() * (rw * drho);
+                    g += jpw.transpose() * (rw * drho);
+                    if !FULL {
+                        continue;
+                    }
+                    let wjp = jpw * drho;
+                    c += jpw.transpose() * wjp;
+                    let u = jtw.transpose() * wjp;
+                    if er.target_slot != NONE {
+                        e[er.target_slot as usize] += u;
+                    }
+                    if er.host_slot != NONE {
+                        e[er.host_slot as usize] -= rp.adjoint.transpose() * u;
+                    }
+                    let mut idx = 0;
+                    for cc in 0..6 {
+                        let (a0, a1) = (drho * jtw[(0, cc)], drho * jtw[(1, cc)]);
+                        for r in cc..6 {
+                            a[idx] += a0 * jtw[(0, r)] + a1 * jtw[(1, r)];
+                            idx += 1;
+                        }
+                    }
+                    continue;
+                }
+                let (a, gg) = &mut pairs[er.pair as usize];
+                let j0 = jt.row(0).transpose();
+                let j1 = jt.row(1).transpose();
+                *gg += j0 * (w0 * residual.x) + j1 * (w1 * residual.y);
+                // dπ/dP = [[fx/z, 0, −fx x/z], [0, fy/z, −fy y/z]]: its zeros are skipped (in
+                // J_p, in A and in J_tᵀ W J_p), as `pose_jacobian`'s: J_t(0, 1) = J_t(1, 0) = 0.
                 let mut wjp = jp;
                 for cc in 0..D {
                     wjp[(0, cc)] *= w0;
@@ -1172,12 +1205,17 @@ mod tests {
     }
 
     /// A window with Huber outliers, a point pushed behind its cameras and a residual cap, so
-    /// that every masking rule and both robust branches occur.
+    /// that every masking rule and both robust branches occur, with diagonal and full
+    /// information edges.
     fn awkward(world: bool) -> (Problem, Options) {
         let (_, mut start) = synthetic::window(6, 40, 2, 1.0, 0.2, 7);
         for e in start.edges.iter_mut() {
             e.huber = 2.0;
             e.weight = Vector2::new(0.5 + (e.point % 3) as f64, 1.5);
+            // Every third edge with a full information (the whitened path).
+            if e.frame % 3 == 1 {
+                e.sqrt_info = Some(nalgebra::Matrix2::new(1.2, -0.7, 0.0, 0.4 + 0.1 * (e.point % 4) as f64));
+            }
         }
         if let Points::InverseDepth { inverse_depth, .. } = &mut start.points {
             inverse_depth[3] = -0.5;

@@ -73,7 +73,7 @@ pub fn window(n: usize, per_frame: usize, n_fixed: usize, noise_px: f64, outlier
                 if rng.uniform() < outliers {
                     target += Vector2::new(30.0 * rng.normal(), 30.0 * rng.normal());
                 }
-                edges.push(Edge { point: pt, frame: f, target, weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
+                edges.push(Edge { point: pt, frame: f, target, weight: Vector2::new(1.0, 1.0), sqrt_info: None, huber: f64::INFINITY });
             }
         }
     }
@@ -111,7 +111,7 @@ pub fn global(n: usize, m: usize, noise_px: f64, seed: u64) -> (Problem, Problem
         for (f, pose) in poses.iter().enumerate().skip(anchor.saturating_sub(3)).take(7) {
             if let Some(mut target) = project(pose, &xw) {
                 target += Vector2::new(noise_px * rng.normal(), noise_px * rng.normal());
-                edges.push(Edge { point: j, frame: f, target, weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
+                edges.push(Edge { point: j, frame: f, target, weight: Vector2::new(1.0, 1.0), sqrt_info: None, huber: f64::INFINITY });
             }
         }
     }
@@ -141,7 +141,7 @@ pub fn to_world(p: &Problem) -> Problem {
         .collect();
     let mut edges = p.edges.clone();
     for i in 0..inverse_depth.len() {
-        edges.push(Edge { point: i, frame: host[i], target: pixel[i], weight: Vector2::new(1.0, 1.0), huber: f64::INFINITY });
+        edges.push(Edge { point: i, frame: host[i], target: pixel[i], weight: Vector2::new(1.0, 1.0), sqrt_info: None, huber: f64::INFINITY });
     }
     edges.sort_by_key(|e| (e.point, e.frame));
     Problem { poses: p.poses.clone(), n_fixed: p.n_fixed, intrinsics: p.intrinsics.clone(), points: Points::World(points), edges, depth_prior: vec![] }

@@ -7,7 +7,7 @@ use super::validate::{
 use crate::ba::{self, DepthPrior, Edge, LinearSolver, Options, Points, Problem};
 use crate::camera::Pinhole;
 use crate::lie::SE3;
-use nalgebra::{Vector2, Vector3};
+use nalgebra::{Matrix2, Vector2, Vector3};
 use numpy::IntoPyArray;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
@@ -30,7 +30,7 @@ fn rows_of<'py>(obj: &Bound<'py, PyAny>, name: &str, len: usize, expected: usize
     inverse_depth=None, point_hosts=None, host_pixels=None, points=None,
     depth_prior=None, depth_prior_weight=None, max_iterations=20, initial_lambda=1e-4, function_tolerance=1e-10, step_tolerance=1e-12,
     min_depth=1e-3, max_residual=f64::INFINITY, linear_solver="auto", return_jacobians=false,
-    chord_threshold=1e-2
+    chord_threshold=1e-2, weights_xy=None
 ))]
 #[allow(clippy::too_many_arguments)]
 fn bundle_adjust<'py>(
@@ -58,6 +58,7 @@ fn bundle_adjust<'py>(
     linear_solver: &str,
     return_jacobians: bool,
     chord_threshold: f64,
+    weights_xy: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let poses = float_rows(poses_cw, "poses_cw", &[7], false)?;
     check_unit_quaternions(&poses, "poses_cw", 3)?;
@@ -76,6 +77,38 @@ fn bundle_adjust<'py>(
         let i = w.as_slice().iter().position(|v| *v <= 0.0).unwrap_or(0);
         return Err(PyValueError::new_err(format!("weights must be > 0; edge {} has {}", i / 2, w.as_slice()[i])));
     }
+    // A full information [[w_x, w_xy], [w_xy, w_y]] per edge: its upper Cholesky factor,
+    // only where w_xy != 0 (the others keep the solver's diagonal path).
+    let sqrt_info: Vec<Option<Matrix2<f64>>> = match weights_xy {
+        None => vec![None; n_edges],
+        Some(o) => {
+            let xy = float_view(o, "weights_xy", &[], false)?;
+            if xy.n != n_edges {
+                return Err(PyValueError::new_err(format!("weights_xy must have {n_edges} entries, got {}", xy.n)));
+            }
+            if return_jacobians {
+                return Err(PyValueError::new_err("return_jacobians is not available with weights_xy"));
+            }
+            let (w, xy) = (w.as_slice(), xy.as_slice());
+            let mut out = Vec::with_capacity(n_edges);
+            for i in 0..n_edges {
+                let (wx, wy, wxy) = (w[2 * i], w[2 * i + 1], xy[i]);
+                let det = wx * wy - wxy * wxy;
+                if det <= 0.0 || !det.is_finite() {
+                    return Err(PyValueError::new_err(format!(
+                        "weights and weights_xy must form positive-definite 2x2 informations; edge {i} has \
+                         [[{wx}, {wxy}], [{wxy}, {wy}]]"
+                    )));
+                }
+                out.push((wxy != 0.0).then(|| {
+                    let a = wx.sqrt();
+                    let b = wxy / a;
+                    Matrix2::new(a, b, 0.0, (wy - b * b).sqrt())
+                }));
+            }
+            out
+        }
+    };
     let hub = match huber {
         None => None,
         Some(h) => {
@@ -162,6 +195,7 @@ fn bundle_adjust<'py>(
                     frame: frames[i] as usize,
                     target: Vector2::new(tg[2 * i], tg[2 * i + 1]),
                     weight: Vector2::new(w[2 * i], w[2 * i + 1]),
+                    sqrt_info: sqrt_info[i],
                     huber: hub.map_or(f64::INFINITY, |h| h[i]),
                 })
                 .collect()

@@ -26,34 +26,96 @@ from typing import Optional, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Observations", "Matcher", "MotionHint", "empty_observations", "spread_mask"]
+__all__ = ["Observations", "Matcher", "MotionHint", "empty_observations", "spread_mask",
+           "structure_information"]
 
 
 @dataclass(frozen=True)
 class Observations:
     """Features of one frame: ``ids`` (N,) int64 track ids, ``uv`` (N, 2) float64 pixels,
-    ``weights`` (N,) float64 confidence (> 0; the BA information per pixel)."""
+    ``weights`` (N,) float64 confidence (> 0; the BA information per pixel) and optionally
+    ``information`` (N, 3) float64 ``[i_xx, i_yy, i_xy]``: the shape of each observation's
+    2x2 information, scaled by its weight (None: isotropic, ``[1, 1, 0]``); see
+    :func:`structure_information`."""
 
     ids: np.ndarray
     uv: np.ndarray
     weights: np.ndarray
+    information: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         n = len(self.ids)
         if self.uv.shape != (n, 2) or self.weights.shape != (n,):
             raise ValueError(f"observations: {n} ids, uv {self.uv.shape}, "
                              f"weights {self.weights.shape}")
+        if self.information is not None and self.information.shape != (n, 3):
+            raise ValueError(f"observations: {n} ids, information {self.information.shape}")
 
     def __len__(self) -> int:
         return len(self.ids)
 
+    def information_or_isotropic(self) -> np.ndarray:
+        """``information``, or ``[1, 1, 0]`` rows when there is none."""
+        if self.information is not None:
+            return self.information
+        return np.tile(np.array([1.0, 1.0, 0.0]), (len(self.ids), 1))
+
     def subset(self, mask: np.ndarray) -> "Observations":
-        return Observations(self.ids[mask], self.uv[mask], self.weights[mask])
+        info = None if self.information is None else self.information[mask]
+        return Observations(self.ids[mask], self.uv[mask], self.weights[mask], info)
 
     @staticmethod
     def concat(a: "Observations", b: "Observations") -> "Observations":
+        info = None
+        if a.information is not None or b.information is not None:
+            info = np.concatenate([a.information_or_isotropic(), b.information_or_isotropic()])
         return Observations(np.concatenate([a.ids, b.ids]), np.concatenate([a.uv, b.uv]),
-                            np.concatenate([a.weights, b.weights]))
+                            np.concatenate([a.weights, b.weights]), info)
+
+
+_MIN_WEAK = 1e-2
+
+
+def structure_information(gray: np.ndarray, uv: np.ndarray, win: int,
+                          ratio: float) -> np.ndarray:
+    """(N, 3) ``[i_xx, i_yy, i_xy]``: the shape of each pixel's 2x2 information, from the
+    structure tensor ``M = sum grad I grad I^T`` over the ``win`` x ``win`` window at ``uv``.
+
+    Lucas-Kanade's estimate has covariance ``sigma^2 M^-1``: on an edge (one large
+    eigenvalue) the match is sure across the edge and unsure along it, and a track slides
+    along the edge as the view changes. The information keeps M's axes; its strong axis
+    gets 1 and its weak axis ``min(1, ratio * lambda_min / lambda_max)`` (at least 0.01,
+    so the information stays positive definite), so patches whose eigenvalues lie within
+    ``ratio`` of each other stay isotropic. Flat patches (M = 0) get ``[1, 1, 0]``."""
+    import cv2
+
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    out = np.tile(np.array([1.0, 1.0, 0.0]), (len(uv), 1))
+    if len(uv) == 0:
+        return out
+    g = np.asarray(gray, np.float32)
+    gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1.0 / 32)
+    gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1.0 / 32)
+    k = (int(win), int(win))
+    h, w = g.shape
+    j = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    i = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    a, b, c = (cv2.boxFilter(m, -1, k, normalize=True)[i, j].astype(np.float64)
+               for m in (gx * gx, gy * gy, gx * gy))
+    half_tr = 0.5 * (a + b)
+    disc = np.sqrt(np.maximum(0.25 * (a - b) ** 2 + c * c, 0.0))
+    hi, lo = half_tr + disc, half_tr - disc
+    ok = hi > 1e-12
+    weak = np.ones(len(uv))
+    weak[ok] = np.clip(float(ratio) * np.maximum(lo[ok], 0.0) / hi[ok], _MIN_WEAK, 1.0)
+    # Unit eigenvector of the strong axis: angle of M's principal direction.
+    theta = 0.5 * np.arctan2(2.0 * c, a - b)
+    cs, sn = np.cos(theta), np.sin(theta)
+    # I = n n^T + weak t t^T with n = (cs, sn), t = (-sn, cs).
+    out[ok, 0] = cs[ok] ** 2 + weak[ok] * sn[ok] ** 2
+    out[ok, 1] = sn[ok] ** 2 + weak[ok] * cs[ok] ** 2
+    out[ok, 2] = (1.0 - weak[ok]) * cs[ok] * sn[ok]
+    return out
 
 
 @dataclass(frozen=True)

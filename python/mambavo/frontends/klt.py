@@ -21,7 +21,8 @@ from typing import Dict, Optional
 import numpy as np
 
 from ..config import FrontendConfig
-from .base import MotionHint, Observations, empty_observations, in_bounds, spread_mask
+from .base import (MotionHint, Observations, empty_observations, in_bounds, spread_mask,
+                   structure_information)
 
 __all__ = ["KLTMatcher"]
 
@@ -82,8 +83,7 @@ class KLTMatcher:
             uv, ok = refine(gray, uv, ok)
         ok &= in_bounds(uv, gray.shape, self.cfg.border)
         self._pending = (gray, ok, uv)
-        return Observations(self._ids[ok].copy(), uv[ok].astype(np.float64),
-                            np.ones(int(ok.sum())))
+        return self._observations(gray, self._ids[ok].copy(), uv[ok].astype(np.float64))
 
     def accept(self, keep: Optional[np.ndarray] = None) -> None:
         if self._pending is None:
@@ -132,9 +132,15 @@ class KLTMatcher:
         self._uv = np.concatenate([self._uv, uv])
         self._anchor = np.concatenate([self._anchor, np.full(len(uv), a, np.int64)])
         self._anchor_uv = np.concatenate([self._anchor_uv, uv])
-        return Observations(ids.copy(), uv.astype(np.float64), np.ones(len(ids)))
+        return self._observations(self._gray, ids.copy(), uv.astype(np.float64))
 
     # --- helpers --------------------------------------------------------------------------
+    def _observations(self, gray: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> Observations:
+        info = None
+        if self.cfg.structure_ratio > 0:
+            info = structure_information(gray, uv, self.cfg.win_size, self.cfg.structure_ratio)
+        return Observations(ids, uv, np.ones(len(ids)), info)
+
     def _normalise(self, gray: np.ndarray) -> np.ndarray:
         """Global gain and offset normalisation (mean 128, std 48): Lucas-Kanade assumes
         constant brightness, auto-exposure does not keep it."""

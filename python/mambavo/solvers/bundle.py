@@ -72,6 +72,7 @@ def bundle_adjust(
     linear_solver: str = "auto",
     return_jacobians: bool = False,
     chord_threshold: float = 1e-2,
+    weights_xy=None,
 ) -> BundleAdjustmentResult:
     """Levenberg–Marquardt bundle adjustment with the points eliminated by Schur complement.
 
@@ -81,6 +82,10 @@ def bundle_adjust(
         edge_points, edge_frames: (E,) integer indices of each observation's point and frame.
         targets: (E, 2) observed pixels (the paper's p + Δp).
         weights: (E, 2) diagonal information per edge, > 0 (default 1).
+        weights_xy: (E,) optional off-diagonal information: edge e then has the full
+            information ``[[w_x, w_xy], [w_xy, w_y]]`` (positive definite), e.g. the
+            structure tensor of its image patch, whose weak axis is where the match is
+            unsure (a point on an edge slides along it). Not with ``return_jacobians``.
         huber: None, a scalar or (E,) Huber thresholds on the whitened residual norm (px).
         inverse_depth, point_hosts, host_pixels: (M,), (M,), (M, 2): anchored inverse-depth
             points (DPVO): ρ = 1/z in the host frame at the host pixel. Or instead:
@@ -141,6 +146,8 @@ def bundle_adjust(
         return_jacobians=bool(return_jacobians),
         chord_threshold=float(chord_threshold),
     )
+    if weights_xy is not None:
+        kwargs["weights_xy"] = as_float64(weights_xy, "weights_xy")
     if points is not None:
         kwargs["points"] = as_float64(points, "points")
     if inverse_depth is not None or point_hosts is not None or host_pixels is not None:
