@@ -344,7 +344,7 @@ def test_planar_decision_waits_for_the_same_winner_three_frames_in_a_row():
     # within 2x of each other. Taking the better one at the first frame past 2 deg of
     # parallax takes a glitch's winner (measured: rotation 2.69 deg off, translation
     # direction 52 deg off, ATE 8.6 %); waiting until the same candidate has won 3 frames
-    # in a row takes the right one 3 frames later (0.09 deg, 1.2 deg, ATE 0.98 %).
+    # in a row takes the right one 3 frames later (0.09 deg, 1.2 deg, ATE 0.94 %).
     seq, frames = _fr360(3)
     _, _, res_first = _run(seq, frames, preset="anchored", init__planar_decision_frames=1)
     assert _bootstrap_rotation_error_deg(seq, res_first.stats["bootstraps"][0]) > 2.0
@@ -373,8 +373,8 @@ def test_bootstrap_waits_while_the_two_view_motion_jumps():
     # fr1/360-rate seed 4, anchored preset: frames 11-16 give two-view motions to frame 10
     # within 1-10 deg of the true direction, below the parallax threshold; frame 17 crosses
     # it with a motion 88 deg off (rotation 2 deg off). Taking it costs the first 36 frames
-    # (measured ATE 5.04 %); refusing motions that disagree with the previous frame's by
-    # more than init.consistency_deg (15) waits for a consistent one (measured 1.03 %).
+    # (measured ATE 5.89 %); refusing motions that disagree with the previous frame's by
+    # more than init.consistency_deg (15) waits for a consistent one (measured 1.00 %).
     seq, frames = _fr360(4)
     _, _, off = _run(seq, frames, preset="anchored", init__consistency_deg=0.0)
     assert _bootstrap_centre_error_deg(seq, off.stats["bootstraps"][0]) > 45.0
@@ -393,7 +393,8 @@ def test_backward_placement_turns_frames_that_see_no_points():
     # fr1/360-rate seed 8, anchored preset: the map starts at frame 17 and frames 0-16 share
     # under 10 map points each; placed by a rotation-only fit to the frame after them and
     # the map's first velocity, then by PnP on the points they triangulate (measured: 73/90
-    # placed and 4.95 % without the fallback, 90/90 and 1.34 % with it).
+    # placed and 4.95 % without the fallback, 90/90 and 1.34 % with it, session 8;
+    # session 10's preset: 0.71 %).
     seq, frames = _fr360(8)
     _, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)

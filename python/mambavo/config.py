@@ -450,13 +450,16 @@ def _anchored() -> Config:
     """Drift-free KLT: each track refined against its anchor keyframe's patch, warped by
     the local affine motion of its neighbours (the Rust core's ``_klt_refine_affine``);
     the planar two-fold ambiguity decided at 2 deg of parallax once the same candidate has
-    won 3 frames in a row. Measured (session 9, OpenCV 5.1, the shared 2-core box):
-    tartanair 0.034 m, kitti06 0.026 m, hololens 0.377 m against the default's 0.141 /
-    0.043 / 0.418 m, and better on rotation-heavy motion, at about 0.7 x the default's
-    frame rate (README, accuracy)."""
+    won 3 frames in a row; immature points (tracks without the parallax to triangulate
+    enter the window BA at the host's median depth), which keep the map fed while the
+    camera turns. Measured (session 10, OpenCV 5.1, the shared 2-core box): tartanair
+    0.048 m, kitti06 0.026 m, hololens 0.442 m against the default's 0.141 / 0.043 /
+    0.416 m, and within 1 % on 6 of 10 rotation-heavy sequences at TUM fr1/360's rates
+    (the default: 1), at a lower frame rate (README, accuracy)."""
     return Config(
         frontend=FrontendConfig(anchor_refine=True, anchor_warp="affine"),
         init=InitConfig(planar_decision_deg=2.0, planar_decision_frames=3),
+        mapping=MappingConfig(immature_points=True),
     )
 
 
