@@ -329,6 +329,11 @@ def _bootstrap_rotation_error_deg(seq, boot):
     return float(np.degrees(rotation_angle(R @ G[:3, :3].T)))
 
 
+def _relative_ate(seq, res):
+    """ATE (Sim(3)) of a run as a fraction of the ground-truth path length."""
+    return ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
+
+
 def test_anchored_preset_at_fr360_rates_within_1_percent():
     # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.49 % (default preset 2.04 %).
     seq, frames = _fr360(1)
@@ -353,9 +358,7 @@ def test_planar_decision_waits_for_the_same_winner_three_frames_in_a_row():
     assert res.stats["planar_disambiguations"] >= 1
     assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 0.5
     assert res.placed.all()
-    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
-    rel_first = ate(seq.ground_truth, res_first.trajectory,
-                    align="sim3").rmse / seq.ground_truth.path_length
+    rel, rel_first = _relative_ate(seq, res), _relative_ate(seq, res_first)
     assert rel <= 0.015 and rel < 0.2 * rel_first, (rel, rel_first)
 
 
@@ -383,10 +386,23 @@ def test_bootstrap_waits_while_the_two_view_motion_jumps():
     assert res.stats["consistency_refusals"] >= 1
     assert _bootstrap_centre_error_deg(seq, res.stats["bootstraps"][0]) < 15.0
     assert res.placed.all()
-    L = seq.ground_truth.path_length
-    rel = ate(seq.ground_truth, res.trajectory, align="sim3").rmse / L
-    rel_off = ate(seq.ground_truth, off.trajectory, align="sim3").rmse / L
+    rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)
     assert rel <= 0.015 and rel < 0.4 * rel_off, (rel, rel_off)
+
+
+def test_immature_points_keep_the_map_fed_while_turning():
+    # fr1/360-rate seed 6, anchored preset: from frame 67 the camera turns into a part of
+    # the room the map has no points in, and new tracks get 0.1-0.45 deg of parallax, under
+    # mapping.min_parallax_deg. Without immature points the PnP inliers fall from 366 to
+    # 20 and the last frames end 17-48 mm off (measured 2.37 %); with them (the preset's
+    # setting) they enter the window BA at the host's median depth (measured 0.87 %).
+    seq, frames = _fr360(6)
+    _, _, off = _run(seq, frames, preset="anchored", mapping__immature_points=False)
+    _, results, res = _run(seq, frames, preset="anchored")
+    _assert_finite_results(results)
+    assert res.placed.all()
+    rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)
+    assert rel <= 0.01 and rel_off > 1.5 * rel, (rel, rel_off)
 
 
 def test_backward_placement_turns_frames_that_see_no_points():
