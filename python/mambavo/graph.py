@@ -28,7 +28,7 @@ from typing import Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from . import _core
-from .frontends.base import Observations
+from .frontends.base import Observations, isotropic_information
 from .vo_geometry import from_pose7, invert, orthonormalise, project, to_pose7
 
 __all__ = ["Keyframe", "KeyframeRecord", "PointFrameGraph", "BAReport", "write_ply",
@@ -556,7 +556,7 @@ class PointFrameGraph:
             e_fr.append(np.full(len(j), fidx[f], np.int64))
             e_uv.append(kf.uv[j])
             e_w.append(kf.weights[j])
-            e_info.append(np.tile([1.0, 1.0, 0.0], (len(j), 1)) if kf.information is None
+            e_info.append(isotropic_information(len(j)) if kf.information is None
                           else kf.information[j])
             e_kf.append(np.full(len(j), f, np.int64))
             e_obs.append(j)

@@ -27,7 +27,7 @@ from typing import Optional, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Observations", "Matcher", "MotionHint", "empty_observations", "spread_mask",
-           "structure_information"]
+           "structure_information", "isotropic_information"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class Observations:
         """``information``, or ``[1, 1, 0]`` rows when there is none."""
         if self.information is not None:
             return self.information
-        return np.tile(np.array([1.0, 1.0, 0.0]), (len(self.ids), 1))
+        return isotropic_information(len(self.ids))
 
     def subset(self, mask: np.ndarray) -> "Observations":
         info = None if self.information is None else self.information[mask]
@@ -76,6 +76,11 @@ class Observations:
 _MIN_WEAK = 1e-2
 
 
+def isotropic_information(n: int) -> np.ndarray:
+    """(n, 3) rows ``[1, 1, 0]``: the identity information of :class:`Observations`."""
+    return np.tile(np.array([1.0, 1.0, 0.0]), (int(n), 1))
+
+
 def structure_information(gray: np.ndarray, uv: np.ndarray, win: int,
                           ratio: float) -> np.ndarray:
     """(N, 3) ``[i_xx, i_yy, i_xy]``: the shape of each pixel's 2x2 information, from the
@@ -90,7 +95,7 @@ def structure_information(gray: np.ndarray, uv: np.ndarray, win: int,
     import cv2
 
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
-    out = np.tile(np.array([1.0, 1.0, 0.0]), (len(uv), 1))
+    out = isotropic_information(len(uv))
     if len(uv) == 0:
         return out
     g = np.asarray(gray, np.float32)
