@@ -172,7 +172,7 @@ class InitConfig:
     #: reference, for at most ``consistency_refusals`` frames per reference: near the
     #: parallax threshold, noise can make the solver jump to a wrong motion (the
     #: rotation-translation ambiguity of small baselines) for one frame, while a real
-    #: motion changes direction smoothly. 0 (default) turns the check off.
+    #: motion changes direction smoothly. 0 turns the check off.
     consistency_deg: float = 15.0
     consistency_refusals: int = 10
 

@@ -8,7 +8,7 @@ pub mod schur;
 pub mod synthetic;
 pub mod workspace;
 
-pub use problem::{DepthPrior, Edge, EdgeJacobians, LinearSolver, Options, Points, Problem, Solution, Status};
+pub use problem::{information_sqrt, DepthPrior, Edge, EdgeJacobians, LinearSolver, Options, Points, Problem, Solution, Status};
 
 use crate::camera::RelativePose;
 use crate::error::{Error, Result};

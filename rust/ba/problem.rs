@@ -42,6 +42,18 @@ pub struct Edge {
     pub huber: f64,
 }
 
+/// The upper Cholesky factor L of the information `[[w_x, w_xy], [w_xy, w_y]]` (Ω = LᵀL),
+/// for `Edge::sqrt_info`; `None` when it is not positive definite (or not finite).
+pub fn information_sqrt(w_x: f64, w_y: f64, w_xy: f64) -> Option<Matrix2<f64>> {
+    let det = w_x * w_y - w_xy * w_xy;
+    if !(w_x > 0.0 && det > 0.0 && det.is_finite()) {
+        return None;
+    }
+    let a = w_x.sqrt();
+    let b = w_xy / a;
+    Some(Matrix2::new(a, b, 0.0, (w_y - b * b).sqrt()))
+}
+
 #[derive(Clone, Debug)]
 pub struct Problem {
     /// World-to-camera poses `T_cw`.
@@ -246,5 +258,22 @@ impl Problem {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn information_sqrt_factors_positive_definite_informations_only() {
+        let l = information_sqrt(2.0, 0.5, -0.7).expect("positive definite");
+        let omega = l.transpose() * l;
+        assert!((omega - Matrix2::new(2.0, -0.7, -0.7, 0.5)).abs().max() < 1e-14);
+        assert_eq!(l[(1, 0)], 0.0);
+        assert!(information_sqrt(1.0, 1.0, 1.0).is_none()); // singular
+        assert!(information_sqrt(1.0, 1.0, 2.0).is_none()); // indefinite
+        assert!(information_sqrt(-1.0, -1.0, 0.0).is_none()); // negative definite
+        assert!(information_sqrt(f64::INFINITY, 1.0, 0.0).is_none());
     }
 }

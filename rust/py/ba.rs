@@ -93,18 +93,13 @@ fn bundle_adjust<'py>(
             let mut out = Vec::with_capacity(n_edges);
             for i in 0..n_edges {
                 let (wx, wy, wxy) = (w[2 * i], w[2 * i + 1], xy[i]);
-                let det = wx * wy - wxy * wxy;
-                if det <= 0.0 || !det.is_finite() {
+                let Some(l) = ba::information_sqrt(wx, wy, wxy) else {
                     return Err(PyValueError::new_err(format!(
                         "weights and weights_xy must form positive-definite 2x2 informations; edge {i} has \
                          [[{wx}, {wxy}], [{wxy}, {wy}]]"
                     )));
-                }
-                out.push((wxy != 0.0).then(|| {
-                    let a = wx.sqrt();
-                    let b = wxy / a;
-                    Matrix2::new(a, b, 0.0, (wy - b * b).sqrt())
-                }));
+                };
+                out.push((wxy != 0.0).then_some(l));
             }
             out
         }
