@@ -4,6 +4,7 @@ synthetic sequences (accuracy, bad input, loss and recovery, finish(), PLY) and 
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -403,6 +404,41 @@ def test_immature_points_keep_the_map_fed_while_turning():
     assert res.placed.all()
     rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)
     assert rel <= 0.01 and rel_off > 1.5 * rel, (rel, rel_off)
+
+
+def test_non_keyframes_are_placed_between_their_two_keyframes():
+    # fr1/360-rate seed 7, anchored preset: a non-keyframe's PnP pose is fitted to nearly
+    # the same map as the next keyframe's, so their errors are alike, and the window BA
+    # then corrects the keyframe. Blending the estimates from both keyframes by time
+    # (keyframe.place_between) measured 0.89 % against 1.09 % from the keyframe before.
+    seq, frames = _fr360(7)
+    _, _, off = _run(seq, frames, preset="anchored", keyframe__place_between=False)
+    odo, results, res = _run(seq, frames, preset="anchored")
+    _assert_finite_results(results)
+    assert res.placed.all()
+    rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)
+    assert rel <= 0.01 and rel < 0.92 * rel_off, (rel, rel_off)
+    hist = odo.graph.history
+    last_kf = max(hist)
+    linked = [f for f in odo._frames if f.kind == "relative" and f.next_ref >= 0]
+    assert len(linked) > 30
+    for f in linked:
+        assert f.ref < f.index < f.next_ref and f.next_ref in hist
+    # After the last keyframe there is nothing to blend with.
+    assert all(f.next_ref < 0 for f in odo._frames if f.index > last_kf)
+    # The blend is the estimate from the keyframe before at its time, the next one's at
+    # its time, and slerp/lerp in between.
+    f = linked[0]
+    T_a = f.T_rel @ hist[f.ref].T_cw
+    T_b = f.T_rel_next @ hist[f.next_ref].T_cw
+    for ts, want in ((hist[f.ref].timestamp, T_a), (hist[f.next_ref].timestamp, T_b)):
+        g = dataclasses.replace(f, timestamp=ts)
+        np.testing.assert_allclose(Odometry._relative_pose(g, hist), want, atol=1e-9)
+    mid = dataclasses.replace(f, timestamp=0.5 * (hist[f.ref].timestamp +
+                                                  hist[f.next_ref].timestamp))
+    c_mid = invert(Odometry._relative_pose(mid, hist))[:3, 3]
+    np.testing.assert_allclose(c_mid, 0.5 * (invert(T_a)[:3, 3] + invert(T_b)[:3, 3]),
+                               atol=1e-9)
 
 
 def test_backward_placement_turns_frames_that_see_no_points():

@@ -226,6 +226,12 @@ class KeyframeConfig:
     rotation_compensated: bool = False
     #: Keyframes in the sliding window (W).
     window: int = 10
+    #: Place a non-keyframe from both keyframes around it: its tracking-time pose relative
+    #: to the keyframe before it and relative to the next keyframe's tracking-time pose,
+    #: blended by time. Both were fitted to nearly the same map, so the next keyframe's
+    #: error is largely the frame's own, and the window BA then corrects the keyframe
+    #: (False: relative to the keyframe before it only, as DPVO keeps it).
+    place_between: bool = True
 
     def validate(self) -> None:
         _integers(self, "max_skipped", "window")

@@ -122,6 +122,9 @@ class _Frame:
     kind: str = "unplaced"             # keyframe | relative | pending | unplaced
     ref: int = -1                      # reference keyframe (relative frames)
     T_rel: Optional[np.ndarray] = None # T_cw(frame) = T_rel @ T_cw(ref)
+    next_ref: int = -1                 # the next keyframe (keyframe.place_between)
+    T_rel_next: Optional[np.ndarray] = None  # T_cw(frame) ~ T_rel_next @ T_cw(next_ref)
+    T_track: Optional[np.ndarray] = None     # tracking-time T_cw, until the next keyframe
     status: str = INITIALISING
     reason: str = ""
     obs: Optional[Observations] = None # kept while pending (placed after the bootstrap)
@@ -213,6 +216,8 @@ class Odometry:
         self._anchor: Optional[np.ndarray] = None     # T_cw the next map starts from
         self._anchor_speed: Optional[float] = None    # per-frame motion before the loss
         self._last_placed: List[Tuple[int, np.ndarray]] = []  # (index, T_cw), newest last
+        # Non-keyframes tracked since the last keyframe (linked to the next one).
+        self._since_keyframe: List[_Frame] = []
         self._matcher_T: Optional[np.ndarray] = None  # T_cw of the matcher's last frame
         self._stats: Dict[str, Any] = dict(reinitialisations=0, ba_runs=0, ba_failures=0,
                                            keyframes=0, backend=solver_backend())
@@ -450,6 +455,12 @@ class Odometry:
             if f.kind == "relative" and f.T_rel is not None and f.ref in sigma:
                 f.T_rel = f.T_rel.copy()
                 f.T_rel[:3, 3] *= sigma[f.ref]
+            if f.T_rel_next is not None and f.next_ref in sigma:
+                f.T_rel_next = f.T_rel_next.copy()
+                f.T_rel_next[:3, 3] *= sigma[f.next_ref]
+        for f in self._since_keyframe:
+            if f.T_track is not None:
+                f.T_track = self._correct_T_cw(corr, f.T_track)[0]
         self._last_placed = [(i, self._correct_T_cw(corr, T)[0]) for i, T in self._last_placed]
         if self._matcher_T is not None:
             self._matcher_T = self._correct_T_cw(corr, self._matcher_T)[0]
@@ -534,7 +545,7 @@ class Odometry:
                 T_cw[i] = hist[f.index].T_cw
                 placed[i] = True
             elif f.kind == "relative" and f.ref in hist:
-                T_cw[i] = f.T_rel @ hist[f.ref].T_cw
+                T_cw[i] = self._relative_pose(f, hist)
                 placed[i] = True
         placed &= np.all(np.isfinite(T_cw.reshape(n, -1)), axis=1)
         T_wc = np.zeros_like(T_cw)
@@ -582,7 +593,34 @@ class Odometry:
         hist = self.graph.history
         if rec.kind == "keyframe":
             return hist[rec.index].T_cw
-        return rec.T_rel @ hist[rec.ref].T_cw
+        return self._relative_pose(rec, hist)
+
+    @staticmethod
+    def _relative_pose(rec: _Frame, hist) -> np.ndarray:
+        """T_cw of a relative frame: from its reference keyframe, and when it has one in
+        the history, blended by time with the estimate from the next keyframe (slerp of
+        the two camera-to-world poses; ``keyframe.place_between``)."""
+        T_a = rec.T_rel @ hist[rec.ref].T_cw
+        if rec.T_rel_next is None or rec.next_ref not in hist:
+            return T_a
+        T_b = rec.T_rel_next @ hist[rec.next_ref].T_cw
+        t_a, t_b = hist[rec.ref].timestamp, hist[rec.next_ref].timestamp
+        s = float(np.clip((rec.timestamp - t_a) / max(t_b - t_a, 1e-12), 0.0, 1.0))
+        return invert(interpolate_pose(invert(T_a), invert(T_b), s))
+
+    def _link_to_next_keyframe(self, T_cw_kf: np.ndarray, kf_index: int) -> None:
+        """Gives the non-keyframes tracked since the last keyframe their pose relative to
+        the new keyframe ``kf_index``, from both tracking-time poses (``T_cw_kf``: the new
+        keyframe's before the window BA moves it; ``kf_index`` < 0: no link, the frames
+        keep their one reference)."""
+        if self.config.keyframe.place_between and kf_index >= 0:
+            for p in self._since_keyframe:
+                if p.kind == "relative" and p.T_track is not None and p.ref < p.index:
+                    p.next_ref = kf_index
+                    p.T_rel_next = p.T_track @ invert(T_cw_kf)
+        for p in self._since_keyframe:
+            p.T_track = None
+        self._since_keyframe = []
 
     def _predict(self, index: int) -> np.ndarray:
         """Constant-velocity T_cw prediction for frame ``index`` (identity: nothing yet)."""
@@ -671,6 +709,7 @@ class Odometry:
         self._anchor_speed = speed if speed and speed > 0 else None
         self.graph.reset()
         self.matcher.reset()
+        self._link_to_next_keyframe(np.eye(4), -1)
         if self._refiner is not None:
             self._refiner.reset()
         self._matcher_T = None
@@ -1244,6 +1283,9 @@ class Odometry:
         obs_k = obs.subset(keep)
         status = RECOVERED if self._recovering else TRACKING
         if is_kf:
+            # A forced keyframe's pose comes from the two-view recovery, whose error is
+            # not the one PnP gave the frames before it: those keep their one reference.
+            self._link_to_next_keyframe(T, -1 if forced else rec.index)
             if len(g.window_frames) >= self.config.keyframe.window:
                 self._place_waiting_before()
             new = self.matcher.make_keyframe()
@@ -1289,6 +1331,8 @@ class Odometry:
             rec.kind = "relative"
             rec.ref = ref.frame
             rec.T_rel = T @ invert(ref.T_cw)
+            rec.T_track = T.copy()
+            self._since_keyframe.append(rec)
         self._recovering = False
         self._lost_count = 0
         self._state = TRACKING
