@@ -41,6 +41,20 @@ impl<'a> GrayImage<'a> {
         self.data[yi * self.width + xi] as f32
     }
 
+    /// [`Self::bilinear`] where the caller knows that `(x, y)` and `(x + 1, y + 1)` are
+    /// inside the image (no border clamping; the same arithmetic, so the same value).
+    #[inline]
+    fn bilinear_inside(&self, x: f32, y: f32) -> f32 {
+        // x, y >= 0: truncation is the floor (and no libm call on baseline x86-64).
+        let (x0, y0) = ((x as u32) as f32, (y as u32) as f32);
+        let (fx, fy) = (x - x0, y - y0);
+        let i = y0 as usize * self.width + x0 as usize;
+        let d = self.data;
+        let top = d[i] as f32 * (1.0 - fx) + d[i + 1] as f32 * fx;
+        let bottom = d[i + self.width] as f32 * (1.0 - fx) + d[i + self.width + 1] as f32 * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+
     #[inline]
     fn bilinear(&self, x: f32, y: f32) -> f32 {
         let (x0, y0) = (x.floor(), y.floor());
@@ -129,11 +143,18 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 
     let (ax, ay) = (a[0] as f32, a[1] as f32);
     let m = ainv.map(|v| v as f32);
     sc.patch.clear();
+    // The affine map's extremes over the square are at its corners: when they (and the
+    // next pixel) are inside the anchor, no sample needs the border.
+    let ef = e as f32;
+    let (rx, ry) = ((m[0].abs() + m[1].abs()) * ef, (m[2].abs() + m[3].abs()) * ef);
+    let inside_anchor = (ax - rx).floor() >= 1.0 && (ay - ry).floor() >= 1.0
+        && (ax + rx).floor() + 2.0 < anchor.width as f32 && (ay + ry).floor() + 2.0 < anchor.height as f32;
     for r in -e..=e {
         let qy = r as f32;
         for c in -e..=e {
             let qx = c as f32;
-            sc.patch.push(anchor.bilinear(ax + m[0] * qx + m[1] * qy, ay + m[2] * qx + m[3] * qy));
+            let (x, y) = (ax + m[0] * qx + m[1] * qy, ay + m[2] * qx + m[3] * qy);
+            sc.patch.push(if inside_anchor { anchor.bilinear_inside(x, y) } else { anchor.bilinear(x, y) });
         }
     }
     let t = |r: isize, c: isize| sc.patch[((r + e) as usize) * side + (c + e) as usize];
@@ -272,6 +293,114 @@ pub fn refine_affine(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[us
     Ok(refine_rows(anchors, current, anchor_of, anchor_uv, ainv, guess, params))
 }
 
+/// A uniform grid over 2-D points (the finite ones) for exact k-nearest-neighbour queries,
+/// with about `per_cell` points in a cell (a brute-force search is O(n²) per frame).
+struct Grid {
+    origin: [f64; 2],
+    cell: f64,
+    size: [usize; 2],
+    /// Points of cell `c` (row-major): `items[start[c]..start[c + 1]]`.
+    start: Vec<usize>,
+    items: Vec<usize>,
+}
+
+impl Grid {
+    fn new(p: &[[f64; 2]], per_cell: f64) -> Grid {
+        let finite: Vec<usize> = (0..p.len()).filter(|&i| p[i][0].is_finite() && p[i][1].is_finite()).collect();
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for &i in &finite {
+            for a in 0..2 {
+                lo[a] = lo[a].min(p[i][a]);
+                hi[a] = hi[a].max(p[i][a]);
+            }
+        }
+        if finite.is_empty() {
+            lo = [0.0; 2];
+            hi = [0.0; 2];
+        }
+        let span = [(hi[0] - lo[0]).max(1e-9), (hi[1] - lo[1]).max(1e-9)];
+        // At most 512 cells a side, whatever the spread of the points.
+        let mut cell = (span[0] * span[1] * per_cell / finite.len().max(1) as f64).sqrt();
+        cell = cell.max(span[0] / 511.0).max(span[1] / 511.0).max(1e-9);
+        let size = [(span[0] / cell) as usize + 1, (span[1] / cell) as usize + 1];
+        let mut grid = Grid { origin: lo, cell, size, start: vec![0; size[0] * size[1] + 1], items: vec![0; finite.len()] };
+        let cells: Vec<usize> = finite.iter().map(|&i| grid.cell_of(p[i]).1).collect();
+        for &c in &cells {
+            grid.start[c + 1] += 1;
+        }
+        for c in 0..size[0] * size[1] {
+            grid.start[c + 1] += grid.start[c];
+        }
+        let mut fill = grid.start.clone();
+        for (&i, &c) in finite.iter().zip(&cells) {
+            grid.items[fill[c]] = i;
+            fill[c] += 1;
+        }
+        grid
+    }
+
+    /// ((column, row), row-major cell index) of a finite point, clamped to the grid.
+    fn cell_of(&self, q: [f64; 2]) -> ([usize; 2], usize) {
+        let cx = (((q[0] - self.origin[0]) / self.cell) as usize).min(self.size[0] - 1);
+        let cy = (((q[1] - self.origin[1]) / self.cell) as usize).min(self.size[1] - 1);
+        ([cx, cy], cy * self.size[0] + cx)
+    }
+
+    /// The `k` points nearest to point `i` (itself included) into `out` as (squared
+    /// distance, index), nearest first (ties by index). False where `i` is not finite or
+    /// fewer than `k` points are.
+    fn k_nearest(&self, p: &[[f64; 2]], i: usize, k: usize, out: &mut Vec<(f64, usize)>) -> bool {
+        out.clear();
+        let q = p[i];
+        if !(q[0].is_finite() && q[1].is_finite()) || self.items.len() < k {
+            return false;
+        }
+        let ([cx, cy], _) = self.cell_of(q);
+        let (cx, cy) = (cx as isize, cy as isize);
+        let (w, h) = (self.size[0] as isize, self.size[1] as isize);
+        let cmp = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        for r in 0isize.. {
+            // The cells at Chebyshev distance r from the query's cell.
+            let mut visit = |x: isize, y: isize| {
+                let c = (y * w + x) as usize;
+                for &j in &self.items[self.start[c]..self.start[c + 1]] {
+                    let (dx, dy) = (p[j][0] - q[0], p[j][1] - q[1]);
+                    out.push((dx * dx + dy * dy, j));
+                }
+            };
+            for y in (cy - r).max(0)..=(cy + r).min(h - 1) {
+                if y == cy - r || y == cy + r {
+                    for x in (cx - r).max(0)..=(cx + r).min(w - 1) {
+                        visit(x, y);
+                    }
+                } else {
+                    // Rows inside the ring: only its two side cells.
+                    if cx - r >= 0 {
+                        visit(cx - r, y);
+                    }
+                    if cx + r < w {
+                        visit(cx + r, y);
+                    }
+                }
+            }
+            let covered = cx - r <= 0 && cy - r <= 0 && cx + r >= w - 1 && cy + r >= h - 1;
+            if out.len() >= k {
+                out.select_nth_unstable_by(k - 1, cmp);
+                // Any point not seen yet is more than r cells away from the query.
+                let reach = r as f64 * self.cell;
+                if covered || out[k - 1].0 <= reach * reach {
+                    break;
+                }
+            } else if covered {
+                break;
+            }
+        }
+        out.truncate(k);
+        out.sort_unstable_by(cmp);
+        true
+    }
+}
+
 /// Row-major linear part `[a b; c d]` of the motion around each track from `src` (its
 /// anchor pixels) to `dst` (its chained estimates): least squares of `dst_j - dst_i ≈
 /// A (src_j - src_i) + t` over the track's `k` nearest tracks in `src` (itself included).
@@ -284,15 +413,13 @@ pub fn local_affines(src: &[[f64; 2]], dst: &[[f64; 2]], k: usize) -> Vec<[f64; 
         return vec![IDENTITY; n];
     }
     let k = k.min(n);
-    let mut order: Vec<(f64, usize)> = Vec::with_capacity(n);
+    let grid = Grid::new(src, 2.0);
     (0..n)
-        .map(|i| {
-            order.clear();
-            order.extend((0..n).map(|j| {
-                let (dx, dy) = (src[j][0] - src[i][0], src[j][1] - src[i][1]);
-                (dx * dx + dy * dy, j)
-            }));
-            order.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+        .into_par_iter()
+        .map_init(Vec::<(f64, usize)>::new, |order, i| {
+            if !grid.k_nearest(src, i, k, order) {
+                return IDENTITY;
+            }
             // Normal equations of [x y 1] -> [u v] (a 3 x 3 system, two right-hand sides),
             // damped by 1e-6 as a guard against coincident neighbours.
             let mut m = [[0.0f64; 3]; 3];
@@ -430,5 +557,47 @@ mod tests {
         let even = RefineParams { win: 20, ..RefineParams::default() };
         assert!(refine_affine(&[t], &t, &[], &[], &[], &[], &even).is_err());
         assert!(GrayImage::new(&tex, w + 1, h, "anchor").is_err());
+    }
+
+    /// The brute-force k nearest (squared distance, index), nearest first, ties by index.
+    fn brute_nearest(p: &[[f64; 2]], i: usize, k: usize) -> Vec<(f64, usize)> {
+        let mut all: Vec<(f64, usize)> = (0..p.len())
+            .filter(|&j| p[j][0].is_finite() && p[j][1].is_finite())
+            .map(|j| ((p[j][0] - p[i][0]).powi(2) + (p[j][1] - p[i][1]).powi(2), j))
+            .collect();
+        all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        all.truncate(k);
+        all
+    }
+
+    #[test]
+    fn grid_neighbours_equal_the_brute_force_ones() {
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let mut uniform = |scale: f64| (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * scale;
+        // Spread out, clustered with exact duplicates, one far outlier and non-finite rows.
+        let mut p: Vec<[f64; 2]> = (0..400).map(|_| [uniform(640.0), uniform(480.0)]).collect();
+        p.extend((0..60).map(|_| [300.0 + uniform(2.0), 200.0 + uniform(2.0)]));
+        p.extend([[301.0, 201.0]; 5]);
+        p.push([1.0e6, -3.0e5]);
+        p.push([f64::NAN, 10.0]);
+        p.push([5.0, f64::INFINITY]);
+        let grid = Grid::new(&p, 2.0);
+        let mut out = Vec::new();
+        for k in [1, 3, 8, 20] {
+            for i in 0..p.len() {
+                let finite = p[i][0].is_finite() && p[i][1].is_finite();
+                assert_eq!(grid.k_nearest(&p, i, k, &mut out), finite);
+                if finite {
+                    let want = brute_nearest(&p, i, k);
+                    // Same distances; the same points except among ties at the k-th.
+                    let d: Vec<f64> = out.iter().map(|o| o.0).collect();
+                    let dw: Vec<f64> = want.iter().map(|o| o.0).collect();
+                    assert_eq!(d, dw, "point {i}, k {k}");
+                    assert_eq!(out[0], (0.0, out[0].1));
+                }
+            }
+        }
+        // Fewer finite points than k.
+        assert!(!Grid::new(&p[..4], 2.0).k_nearest(&p[..4], 0, 5, &mut out));
     }
 }

@@ -457,8 +457,8 @@ def test_backward_placement_turns_frames_that_see_no_points():
 
 
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
-                          "monocular tracker measured ATE 9.95 % of the path on this sequence "
-                          "(session 10, OpenCV 5.1; 9.4 % in session 8); a track sees "
+                          "monocular tracker measured ATE 9.92 % of the path on this sequence "
+                          "(session 11, OpenCV 5.1; 9.4 % in session 8); a track sees "
                           "only "
                           "~2.3 px of translation parallax against ~0.5 px of KLT error; "
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "
