@@ -4,25 +4,19 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use mambavo_core::klt::{local_affines, refine_tracks, GrayImage, RefineParams};
+use mambavo_core::rng::SplitMix64;
 use std::hint::black_box;
 
-struct Rng(u64);
-
-impl Rng {
-    fn uniform(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545F4914F6CDD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
+fn uniform(rng: &mut SplitMix64) -> f64 {
+    (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 const W: usize = 640;
 const H: usize = 480;
 
 fn tracks(n: usize, shift: [f64; 2]) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
-    let mut rng = Rng(0x9E37_79B9_7F4A_7C15);
-    let src: Vec<[f64; 2]> = (0..n).map(|_| [20.0 + 600.0 * rng.uniform(), 20.0 + 440.0 * rng.uniform()]).collect();
+    let mut rng = SplitMix64::new(11);
+    let src: Vec<[f64; 2]> = (0..n).map(|_| [20.0 + 600.0 * uniform(&mut rng), 20.0 + 440.0 * uniform(&mut rng)]).collect();
     let dst = src.iter().map(|p| [p[0] + shift[0] + 0.01 * (p[1] - 240.0), p[1] + shift[1]]).collect();
     (src, dst)
 }
