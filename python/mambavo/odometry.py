@@ -6,8 +6,9 @@ map points gives the pose (a depth input, when given, makes points at once); whi
 is no map, the two-view solver bootstraps one as soon as it reports enough parallax;
 keyframes create points (triangulation or depth), run the window BA (Rust) and slide the
 window (W = 10). A frame that is not a keyframe keeps only its pose relative to its
-reference keyframe, so :meth:`Odometry.finish` returns every frame's pose after the
-keyframes were refined, as DPVO does.
+reference keyframe (and, with ``keyframe.place_between``, relative to the next keyframe's
+tracking-time pose, the two blended by time), so :meth:`Odometry.finish` returns every
+frame's pose after the keyframes were refined, as DPVO does.
 
 Tracking loss (too few PnP inliers, repeated BA failures) is detected: after
 ``tracking.max_lost_frames`` frames without a pose the map is re-initialised and the
@@ -588,13 +589,6 @@ class Odometry:
             stats=stats)
 
     # --- helpers --------------------------------------------------------------------------
-    def _pose_now(self, rec: _Frame) -> np.ndarray:
-        """T_cw of a placed frame record."""
-        hist = self.graph.history
-        if rec.kind == "keyframe":
-            return hist[rec.index].T_cw
-        return self._relative_pose(rec, hist)
-
     @staticmethod
     def _relative_pose(rec: _Frame, hist) -> np.ndarray:
         """T_cw of a relative frame: from its reference keyframe, and when it has one in
