@@ -125,7 +125,6 @@ class _Frame:
     T_rel: Optional[np.ndarray] = None # T_cw(frame) = T_rel @ T_cw(ref)
     next_ref: int = -1                 # the next keyframe (keyframe.place_between)
     T_rel_next: Optional[np.ndarray] = None  # T_cw(frame) ~ T_rel_next @ T_cw(next_ref)
-    T_track: Optional[np.ndarray] = None     # tracking-time T_cw, until the next keyframe
     status: str = INITIALISING
     reason: str = ""
     obs: Optional[Observations] = None # kept while pending (placed after the bootstrap)
@@ -217,8 +216,9 @@ class Odometry:
         self._anchor: Optional[np.ndarray] = None     # T_cw the next map starts from
         self._anchor_speed: Optional[float] = None    # per-frame motion before the loss
         self._last_placed: List[Tuple[int, np.ndarray]] = []  # (index, T_cw), newest last
-        # Non-keyframes tracked since the last keyframe (linked to the next one).
-        self._since_keyframe: List[_Frame] = []
+        # Non-keyframes tracked since the last keyframe, with their tracking-time T_cw
+        # (linked to the next keyframe by keyframe.place_between).
+        self._since_keyframe: List[Tuple[_Frame, np.ndarray]] = []
         self._matcher_T: Optional[np.ndarray] = None  # T_cw of the matcher's last frame
         self._stats: Dict[str, Any] = dict(reinitialisations=0, ba_runs=0, ba_failures=0,
                                            keyframes=0, backend=solver_backend())
@@ -459,9 +459,8 @@ class Odometry:
             if f.T_rel_next is not None and f.next_ref in sigma:
                 f.T_rel_next = f.T_rel_next.copy()
                 f.T_rel_next[:3, 3] *= sigma[f.next_ref]
-        for f in self._since_keyframe:
-            if f.T_track is not None:
-                f.T_track = self._correct_T_cw(corr, f.T_track)[0]
+        self._since_keyframe = [(f, self._correct_T_cw(corr, T)[0])
+                                for f, T in self._since_keyframe]
         self._last_placed = [(i, self._correct_T_cw(corr, T)[0]) for i, T in self._last_placed]
         if self._matcher_T is not None:
             self._matcher_T = self._correct_T_cw(corr, self._matcher_T)[0]
@@ -602,18 +601,16 @@ class Odometry:
         s = float(np.clip((rec.timestamp - t_a) / max(t_b - t_a, 1e-12), 0.0, 1.0))
         return invert(interpolate_pose(invert(T_a), invert(T_b), s))
 
-    def _link_to_next_keyframe(self, T_cw_kf: np.ndarray, kf_index: int) -> None:
+    def _link_to_next_keyframe(self, kf_index: Optional[int],
+                               T_cw_kf: Optional[np.ndarray] = None) -> None:
         """Gives the non-keyframes tracked since the last keyframe their pose relative to
         the new keyframe ``kf_index``, from both tracking-time poses (``T_cw_kf``: the new
-        keyframe's before the window BA moves it; ``kf_index`` < 0: no link, the frames
+        keyframe's before the window BA moves it; ``kf_index`` None: no link, the frames
         keep their one reference)."""
-        if self.config.keyframe.place_between and kf_index >= 0:
-            for p in self._since_keyframe:
-                if p.kind == "relative" and p.T_track is not None and p.ref < p.index:
-                    p.next_ref = kf_index
-                    p.T_rel_next = p.T_track @ invert(T_cw_kf)
-        for p in self._since_keyframe:
-            p.T_track = None
+        if self.config.keyframe.place_between and kf_index is not None:
+            T_kc = invert(T_cw_kf)
+            for p, T_track in self._since_keyframe:
+                p.next_ref, p.T_rel_next = kf_index, T_track @ T_kc
         self._since_keyframe = []
 
     def _predict(self, index: int) -> np.ndarray:
@@ -703,7 +700,7 @@ class Odometry:
         self._anchor_speed = speed if speed and speed > 0 else None
         self.graph.reset()
         self.matcher.reset()
-        self._link_to_next_keyframe(np.eye(4), -1)
+        self._link_to_next_keyframe(None)
         if self._refiner is not None:
             self._refiner.reset()
         self._matcher_T = None
@@ -1279,7 +1276,7 @@ class Odometry:
         if is_kf:
             # A forced keyframe's pose comes from the two-view recovery, whose error is
             # not the one PnP gave the frames before it: those keep their one reference.
-            self._link_to_next_keyframe(T, -1 if forced else rec.index)
+            self._link_to_next_keyframe(None if forced else rec.index, T)
             if len(g.window_frames) >= self.config.keyframe.window:
                 self._place_waiting_before()
             new = self.matcher.make_keyframe()
@@ -1325,8 +1322,7 @@ class Odometry:
             rec.kind = "relative"
             rec.ref = ref.frame
             rec.T_rel = T @ invert(ref.T_cw)
-            rec.T_track = T.copy()
-            self._since_keyframe.append(rec)
+            self._since_keyframe.append((rec, T.copy()))
         self._recovering = False
         self._lost_count = 0
         self._state = TRACKING
