@@ -19,7 +19,7 @@ from mambavo.eval.transforms import rotation_angle
 from mambavo.frontends import Matcher, make_matcher
 from mambavo.graph import read_ply, write_ply
 from mambavo.odometry import STATUSES, Odometry
-from mambavo.vo_geometry import from_pose7, invert
+from mambavo.vo_geometry import from_pose7, invert, project
 
 # --- shared sequences (rendered once per module) ------------------------------------------
 
@@ -391,6 +391,53 @@ def test_bootstrap_waits_while_the_two_view_motion_jumps():
     assert rel <= 0.015 and rel < 0.4 * rel_off, (rel, rel_off)
 
 
+def _initialising_track_errors(seq, n, **overrides):
+    """Per initialising frame of the first ``n``: the fraction of the front end's tracks
+    more than 2 px from the ground-truth projection of their first observation."""
+    M, K = seq.ground_truth.matrices, seq.camera.intrinsics
+    odo = Odometry(camera=seq.camera, **overrides)
+    frames = [seq[i] for i in range(n)]
+    seen, first, out = {}, {}, []
+    track = odo.matcher.track
+
+    def recording_track(gray, hint=None):
+        seen["obs"] = track(gray, hint)
+        return seen["obs"]
+
+    odo.matcher.track = recording_track
+    for i, f in enumerate(frames):
+        seen.pop("obs", None)
+        initialising = odo._state == "initialising"
+        odo.track(f.image, f.timestamp)
+        obs = seen.get("obs")
+        if obs is not None and initialising:
+            known = [(k, first[t]) for k, t in enumerate(obs.ids.tolist()) if t in first]
+            if known:
+                k_obs = np.array([k for k, _ in known])
+                X = np.array([seq.camera.unproject(uv0[None], np.array([
+                    frames[j].depth[int(round(uv0[1])), int(round(uv0[0]))]]))[0]
+                    @ M[j][:3, :3].T + M[j][:3, 3] for _, (j, uv0) in known])
+                uv, _ = project(invert(M[i]), X, K)
+                out.append(float(np.mean(np.linalg.norm(uv - obs.uv[k_obs], axis=1) > 2.0)))
+        for t, uv0 in zip(odo.matcher._ids.tolist(), np.asarray(odo.matcher._uv, float)):
+            first.setdefault(t, (i, uv0))
+    return np.array(out)
+
+
+def test_initialisation_starts_the_front_end_from_the_last_turn():
+    # The 2.2 rad/s preset, seed 3, anchored: frame 28 -> 29 moves the image by 25-40 px.
+    # Lucas-Kanade started from zero motion left 69 % of the tracks 28-60 px off, yet
+    # through the forward-backward check (the textures repeat), and the bootstrap took
+    # them (measured ATE 20.6 % of the path). Started from the last pair's rotation
+    # (init.hint_flow_px) the tracks stay right (measured: at most 4 % over 2 px).
+    seq = make_sequence(seed=3, num_frames=90, width=320, height=240, motion="rotation",
+                        scene="boxes", noise=1.0)
+    off = _initialising_track_errors(seq, 30, preset="anchored", init__hint_flow_px=1e9)
+    assert off.max() > 0.5
+    on = _initialising_track_errors(seq, 30, preset="anchored")
+    assert len(on) == 29 and on.max() <= 0.06, on   # frames 1-29, all still initialising
+
+
 def test_immature_points_keep_the_map_fed_while_turning():
     # fr1/360-rate seed 6, anchored preset: from frame 67 the camera turns into a part of
     # the room the map has no points in, and new tracks get 0.1-0.45 deg of parallax, under
@@ -457,8 +504,9 @@ def test_backward_placement_turns_frames_that_see_no_points():
 
 
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
-                          "monocular tracker measured ATE 9.92 % of the path on this sequence "
-                          "(session 11, OpenCV 5.1; 9.4 % in session 8); a track sees "
+                          "monocular tracker measured ATE 7.12 % of the path on this sequence "
+                          "(session 12, OpenCV 5.1; 9.92 % in session 11, before "
+                          "init.hint_flow_px); a track sees "
                           "only "
                           "~2.3 px of translation parallax against ~0.5 px of KLT error; "
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "

@@ -369,21 +369,29 @@ def test_rotation_flows_separate_rotation_from_parallax():
     assert r > 0.5 * e > 1.0
 
 
+def _turned_view(K, seed, n, rvec):
+    """Points 2-6 m ahead, their pixels, and a camera turned by ``rvec`` (Rodrigues): X,
+    uv1, T (world to turned camera), uv2."""
+    import cv2
+
+    from mambavo.vo_geometry import project
+
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(2, 6, n)]
+    uv1, _ = project(np.eye(4), X, K)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64))[0]
+    return X, uv1, T, project(T, X, K)[0]
+
+
 def test_rotation_only_fit_recovers_a_pure_rotation():
     # The backward placement's fallback for a frame that sees too few points: its rotation
     # from a rotation-only fit to the next frame's tracks.
-    import cv2
-
     from mambavo.eval.transforms import rotation_angle
     from mambavo.vo_geometry import project, rotation_only_fit
 
     K = np.array([228.5, 228.5, 159.5, 119.5])
-    rng = np.random.default_rng(5)
-    X = np.c_[rng.uniform(-2, 2, 150), rng.uniform(-1.5, 1.5, 150), rng.uniform(2, 6, 150)]
-    uv1, _ = project(np.eye(4), X, K)
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0]
-    uv2, _ = project(T, X, K)
+    X, uv1, T, uv2 = _turned_view(K, 5, 150, [0.02, -0.03, 0.01])
     R = rotation_only_fit(uv1, uv2, K)
     assert rotation_angle(R @ T[:3, :3].T) < 1e-9
     # A frame's worth of sideways translation (7 mm at 2-6 m) biases it by about t / z
@@ -396,3 +404,17 @@ def test_rotation_only_fit_recovers_a_pure_rotation():
         rotation_only_fit(uv1, uv2[:10], K)
     with pytest.raises(ValueError, match="at least 3"):
         rotation_only_fit(uv1[:2], uv2[:2], K)
+
+
+def test_rotation_homography_maps_pixels_as_the_rotated_camera_sees_them():
+    from mambavo.vo_geometry import apply_homography, rotation_homography
+
+    K = np.array([228.5, 230.0, 159.5, 119.5])
+    _, uv1, T, uv2 = _turned_view(K, 6, 50, [0.05, -0.08, 0.02])
+    H = rotation_homography(T[:3, :3], K)
+    assert np.abs(apply_homography(H, uv1) - uv2).max() < 1e-9
+    assert np.allclose(rotation_homography(np.eye(3), K), np.eye(3))
+    # A pixel the homography sends to infinity comes back non-finite, not as an error.
+    H_inf = np.array([[1.0, 0, 0], [0, 1.0, 0], [1.0, 0, -10.0]])
+    out = apply_homography(H_inf, np.array([[10.0, 5.0], [3.0, 4.0]]))
+    assert not np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))

@@ -175,6 +175,15 @@ class InitConfig:
     #: motion changes direction smoothly. 0 turns the check off.
     consistency_deg: float = 15.0
     consistency_refusals: int = 10
+    #: While initialising there is no pose to predict the next frame from, so the front
+    #: end starts from the last pair's rotation-only motion once that moves the image by
+    #: more than this (median, pixels). Lucas-Kanade started from zero motion (4 pyramid
+    #: levels, 21 px window) leaves 1-2 % of its tracks wrong below 25 px of motion but
+    #: 17 % (up to all of them) at 25-30 px, wrong tracks that pass the forward-backward
+    #: check on repetitive textures (synthetic 2.2 rad/s turns); below this the start
+    #: stays at zero motion, where it is reliable. 0: always the last pair's motion (a
+    #: large value: never).
+    hint_flow_px: float = 15.0
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
@@ -184,6 +193,7 @@ class InitConfig:
                       "planar_decision_deg", "consistency_deg", "consistency_refusals")
         _integers(self, "rotation_refusals", "planar_decision_frames", "consistency_refusals")
         _positive(self, "planar_decision_frames")
+        _non_negative(self, "hint_flow_px")
 
 
 @dataclass

@@ -31,8 +31,9 @@ from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
-from .vo_geometry import (TwoViewOutcome, from_pose7, interpolate_pose, invert,
-                          orthonormalise, rotation_flows, rotation_only_fit, sampson_distance,
+from .vo_geometry import (TwoViewOutcome, apply_homography, from_pose7, interpolate_pose,
+                          invert, orthonormalise, rotation_flows, rotation_homography,
+                          rotation_only_fit, sampson_distance,
                           solve_pnp, solve_two_view, solver_backend, to_pose7,
                           triangulate_linear)
 from .vo_geometry import project as project_points
@@ -207,6 +208,10 @@ class Odometry:
         self._warned_channels = False
         self._state = INITIALISING
         self._init_ref: Optional[Dict[str, Any]] = None
+        # While initialising: the last frame's tracks (ids, uv) and the image motion of the
+        # last pair as a rotation-only homography (the front end's constant-velocity hint
+        # before there is a pose to predict from).
+        self._init_motion: Optional[Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]] = None
         # Frames that waited before the bootstrap's reference, with the keyframe they will
         # be placed relative to: placed once the window has refined the map around them.
         self._waiting_before: Optional[Tuple[List[_Frame], int]] = None
@@ -674,10 +679,7 @@ class Odometry:
         if self._matcher_T is None or len(self._last_placed) < 2:
             return None
         T_pred = self._predict(index)
-        R_rel = T_pred[:3, :3] @ self._matcher_T[:3, :3].T
-        fx, fy, cx, cy = self.K
-        Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-        H = Km @ R_rel @ np.linalg.inv(Km)
+        H = rotation_homography(T_pred[:3, :3] @ self._matcher_T[:3, :3].T, self.K)
         g = self.graph
         hp = np.nonzero(g.has_point)[0]
         if len(hp) == 0:
@@ -719,9 +721,12 @@ class Odometry:
         ``carry``: earlier frames still waiting to be placed."""
         if tracked is None:
             self.matcher.reset()
+            self._init_motion = None
             tracked = self.matcher.track(gray)
         self.matcher.accept()
         obs = Observations.concat(tracked, self.matcher.make_keyframe())
+        H = self._init_motion[2] if self._init_motion is not None else None
+        self._init_motion = (obs.ids, obs.uv, H)
         if len(obs) < self.config.init.min_tracks:
             self.matcher.reset()
             for p in carry:
@@ -760,12 +765,50 @@ class Odometry:
                               pending=pending)
         return self._result(rec, T0, False, INITIALISING, 0, False, "reference frame")
 
+    def _init_hint(self) -> Optional[MotionHint]:
+        """The last pair's rotation-only image motion (constant angular velocity) as the
+        front end's starting point while initialising, when that motion exceeds
+        ``init.hint_flow_px``: Lucas-Kanade started from zero motion converges to wrong
+        positions that still pass the forward-backward check once the image moves 25 px or
+        more between frames (repetitive textures), and the two-view solver then bootstraps
+        on them."""
+        if self._init_motion is None or self._init_motion[2] is None:
+            return None
+        return MotionHint(self._init_motion[2])
+
+    def _update_init_motion(self, obs: Observations) -> None:
+        """Rotation-only fit of the last frame's tracks to ``obs`` (two passes, the second
+        without the tracks the first leaves more than 3 px off, or 3x the median); kept as
+        the next frame's hint when its median image motion exceeds ``init.hint_flow_px``."""
+        if self._init_motion is None:
+            self._init_motion = (obs.ids, obs.uv, None)
+            return
+        ids0, uv0, _ = self._init_motion
+        k = _index_of(ids0, obs.ids)
+        m = k >= 0
+        H = None
+        if m.sum() >= self.config.tracking.min_inliers:
+            uv1, uv2 = uv0[k[m]], obs.uv[m]
+            H = rotation_homography(rotation_only_fit(uv1, uv2, self.K), self.K)
+            e = np.linalg.norm(apply_homography(H, uv1) - uv2, axis=1)
+            good = e <= max(3.0, 3.0 * float(np.median(e)))
+            H = None
+            if good.sum() >= self.config.tracking.min_inliers:
+                H = rotation_homography(rotation_only_fit(uv1[good], uv2[good], self.K),
+                                        self.K)
+                flow = np.linalg.norm(apply_homography(H, uv1) - uv1, axis=1)
+                if not (np.all(np.isfinite(H)) and
+                        float(np.median(flow)) > self.config.init.hint_flow_px):
+                    H = None
+        self._init_motion = (obs.ids, obs.uv, H)
+
     def _initialise(self, rec: _Frame, gray, colour, dmap) -> TrackResult:
         ic = self.config.init
         if self._init_ref is None:
             return self._start_reference(rec, gray, colour, dmap)
         ref = self._init_ref
-        obs = self.matcher.track(gray)
+        obs = self.matcher.track(gray, self._init_hint())
+        self._update_init_motion(obs)
         ref_obs: Observations = ref["obs"]
         j = _index_of(ref_obs.ids, obs.ids)
         common = j >= 0
@@ -1259,10 +1302,7 @@ class Odometry:
             if self.config.keyframe.rotation_compensated:
                 # Parallax proper: the displacement a pure rotation does not explain.
                 R = T[:3, :3] @ ref.T_cw[:3, :3].T
-                fx, fy, cx, cy = self.K
-                Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-                q = np.c_[uv_ref, np.ones(len(uv_ref))] @ (Km @ R @ np.linalg.inv(Km)).T
-                uv_ref = q[:, :2] / q[:, 2:3]
+                uv_ref = apply_homography(rotation_homography(R, self.K), uv_ref)
             parallax = float(np.median(np.linalg.norm(obs.uv[ok_common] - uv_ref, axis=1)))
         else:
             parallax = float("nan")

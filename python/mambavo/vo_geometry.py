@@ -21,6 +21,7 @@ __all__ = [
     "to_pose7", "from_pose7", "invert", "project", "bearings", "triangulate_linear",
     "solve_pnp", "solve_two_view", "PnPOutcome", "TwoViewOutcome", "solver_backend",
     "interpolate_pose", "sampson_distance", "rotation_flows", "rotation_only_fit",
+    "rotation_homography", "apply_homography",
 ]
 
 
@@ -162,6 +163,21 @@ def rotation_only_fit(uv1: np.ndarray, uv2: np.ndarray, K) -> np.ndarray:
     n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(n2.T @ n1)
     return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def rotation_homography(R: np.ndarray, K) -> np.ndarray:
+    """The image homography ``K R K⁻¹`` of a pure camera rotation ``R`` (x2 = R x1)."""
+    fx, fy, cx, cy = K
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    return Km @ np.asarray(R, np.float64) @ np.linalg.inv(Km)
+
+
+def apply_homography(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) mapped by the 3x3 homography ``H`` (non-finite where a pixel maps to
+    infinity)."""
+    q = np.c_[uv, np.ones(len(uv))] @ np.asarray(H, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
 
 
 def rotation_flows(uv1: np.ndarray, uv2: np.ndarray, R_21: np.ndarray, K
