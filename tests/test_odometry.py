@@ -87,6 +87,7 @@ def test_presets_and_overrides():
     dict(init__rotation_ratio=-1.0), dict(init__rotation_refusals=1.5),
     dict(init__consistency_deg=-5.0), dict(init__consistency_refusals=2.5),
     dict(frontend__structure_ratio=-1.0),
+    dict(init__hint_flow_px=-1.0), dict(init__hint_flow_px=float("nan")),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
