@@ -324,6 +324,15 @@ def _fr360(seed):
     return seq, [seq[i] for i in range(len(seq))]
 
 
+def _anchored_with_and_without(seed, **off_overrides):
+    """The anchored preset on fr1/360-rate seed ``seed``, as it is and with
+    ``off_overrides``: (seq, odometry, per-frame results, result, result without)."""
+    seq, frames = _fr360(seed)
+    _, _, off = _run(seq, frames, preset="anchored", **off_overrides)
+    odo, results, res = _run(seq, frames, preset="anchored")
+    return seq, odo, results, res, off
+
+
 def _bootstrap_rotation_error_deg(seq, boot):
     M = seq.ground_truth.matrices
     G = invert(M[boot["frame"]]) @ M[boot["reference"]]
@@ -380,10 +389,8 @@ def test_bootstrap_waits_while_the_two_view_motion_jumps():
     # it with a motion 88 deg off (rotation 2 deg off). Taking it costs the first 36 frames
     # (measured ATE 5.89 %); refusing motions that disagree with the previous frame's by
     # more than init.consistency_deg (15) waits for a consistent one (measured 1.00 %).
-    seq, frames = _fr360(4)
-    _, _, off = _run(seq, frames, preset="anchored", init__consistency_deg=0.0)
+    seq, _, results, res, off = _anchored_with_and_without(4, init__consistency_deg=0.0)
     assert _bootstrap_centre_error_deg(seq, off.stats["bootstraps"][0]) > 45.0
-    odo, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
     assert res.stats["consistency_refusals"] >= 1
     assert _bootstrap_centre_error_deg(seq, res.stats["bootstraps"][0]) < 15.0
@@ -445,9 +452,7 @@ def test_immature_points_keep_the_map_fed_while_turning():
     # mapping.min_parallax_deg. Without immature points the PnP inliers fall from 366 to
     # 20 and the last frames end 17-48 mm off (measured 2.37 %); with them (the preset's
     # setting) they enter the window BA at the host's median depth (measured 0.87 %).
-    seq, frames = _fr360(6)
-    _, _, off = _run(seq, frames, preset="anchored", mapping__immature_points=False)
-    _, results, res = _run(seq, frames, preset="anchored")
+    seq, _, results, res, off = _anchored_with_and_without(6, mapping__immature_points=False)
     _assert_finite_results(results)
     assert res.placed.all()
     rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)
@@ -459,9 +464,7 @@ def test_non_keyframes_are_placed_between_their_two_keyframes():
     # the same map as the next keyframe's, so their errors are alike, and the window BA
     # then corrects the keyframe. Blending the estimates from both keyframes by time
     # (keyframe.place_between) measured 0.89 % against 1.09 % from the keyframe before.
-    seq, frames = _fr360(7)
-    _, _, off = _run(seq, frames, preset="anchored", keyframe__place_between=False)
-    odo, results, res = _run(seq, frames, preset="anchored")
+    seq, odo, results, res, off = _anchored_with_and_without(7, keyframe__place_between=False)
     _assert_finite_results(results)
     assert res.placed.all()
     rel, rel_off = _relative_ate(seq, res), _relative_ate(seq, off)

@@ -208,10 +208,11 @@ class Odometry:
         self._warned_channels = False
         self._state = INITIALISING
         self._init_ref: Optional[Dict[str, Any]] = None
-        # While initialising: the last frame's tracks (ids, uv) and the image motion of the
-        # last pair as a rotation-only homography (the front end's constant-velocity hint
-        # before there is a pose to predict from).
-        self._init_motion: Optional[Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]] = None
+        # While initialising: the last frame's tracks, and the last pair's image motion as
+        # a rotation-only homography when it is large (the front end's constant-velocity
+        # start before there is a pose to predict from; init.hint_flow_px).
+        self._init_last: Optional[Observations] = None
+        self._init_H: Optional[np.ndarray] = None
         # Frames that waited before the bootstrap's reference, with the keyframe they will
         # be placed relative to: placed once the window has refined the map around them.
         self._waiting_before: Optional[Tuple[List[_Frame], int]] = None
@@ -721,12 +722,11 @@ class Odometry:
         ``carry``: earlier frames still waiting to be placed."""
         if tracked is None:
             self.matcher.reset()
-            self._init_motion = None
+            self._init_H = None
             tracked = self.matcher.track(gray)
         self.matcher.accept()
         obs = Observations.concat(tracked, self.matcher.make_keyframe())
-        H = self._init_motion[2] if self._init_motion is not None else None
-        self._init_motion = (obs.ids, obs.uv, H)
+        self._init_last = obs
         if len(obs) < self.config.init.min_tracks:
             self.matcher.reset()
             for p in carry:
@@ -772,35 +772,30 @@ class Odometry:
         positions that still pass the forward-backward check once the image moves 25 px or
         more between frames (repetitive textures), and the two-view solver then bootstraps
         on them."""
-        if self._init_motion is None or self._init_motion[2] is None:
-            return None
-        return MotionHint(self._init_motion[2])
+        return MotionHint(self._init_H) if self._init_H is not None else None
 
     def _update_init_motion(self, obs: Observations) -> None:
         """Rotation-only fit of the last frame's tracks to ``obs`` (two passes, the second
         without the tracks the first leaves more than 3 px off, or 3x the median); kept as
         the next frame's hint when its median image motion exceeds ``init.hint_flow_px``."""
-        if self._init_motion is None:
-            self._init_motion = (obs.ids, obs.uv, None)
+        last, self._init_last, self._init_H = self._init_last, obs, None
+        if last is None:
             return
-        ids0, uv0, _ = self._init_motion
-        k = _index_of(ids0, obs.ids)
+        k = _index_of(last.ids, obs.ids)
         m = k >= 0
-        H = None
-        if m.sum() >= self.config.tracking.min_inliers:
-            uv1, uv2 = uv0[k[m]], obs.uv[m]
-            H = rotation_homography(rotation_only_fit(uv1, uv2, self.K), self.K)
-            e = np.linalg.norm(apply_homography(H, uv1) - uv2, axis=1)
-            good = e <= max(3.0, 3.0 * float(np.median(e)))
-            H = None
-            if good.sum() >= self.config.tracking.min_inliers:
-                H = rotation_homography(rotation_only_fit(uv1[good], uv2[good], self.K),
-                                        self.K)
-                flow = np.linalg.norm(apply_homography(H, uv1) - uv1, axis=1)
-                if not (np.all(np.isfinite(H)) and
-                        float(np.median(flow)) > self.config.init.hint_flow_px):
-                    H = None
-        self._init_motion = (obs.ids, obs.uv, H)
+        need = self.config.tracking.min_inliers
+        if m.sum() < need:
+            return
+        uv1, uv2 = last.uv[k[m]], obs.uv[m]
+        H = rotation_homography(rotation_only_fit(uv1, uv2, self.K), self.K)
+        e = np.linalg.norm(apply_homography(H, uv1) - uv2, axis=1)
+        good = e <= max(3.0, 3.0 * float(np.median(e)))
+        if good.sum() < need:
+            return
+        H = rotation_homography(rotation_only_fit(uv1[good], uv2[good], self.K), self.K)
+        flow = np.linalg.norm(apply_homography(H, uv1) - uv1, axis=1)
+        if np.all(np.isfinite(H)) and float(np.median(flow)) > self.config.init.hint_flow_px:
+            self._init_H = H
 
     def _initialise(self, rec: _Frame, gray, colour, dmap) -> TrackResult:
         ic = self.config.init
