@@ -5,6 +5,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON="${PYTHON:-python3}"
 
+# The build needs about 8 GB (cargo targets, a venv with torch); say so before it fails.
+free_kb=$(df -Pk . | awk 'NR == 2 {print $4}')
+echo "== disk: $((free_kb / 1024 / 1024)) GiB free here"
+if [ "$free_kb" -lt $((8 * 1024 * 1024)) ]; then
+    echo "warning: under 8 GiB free; the install may run out of space" >&2
+fi
+
 echo "== cargo test"
 cargo test --release --locked 2>&1 | tee /tmp/mambavo-cargo-test.log
 # cargo exits 0 when no test ran; make that a failure.
