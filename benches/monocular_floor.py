@@ -51,8 +51,8 @@ BORDER = 8
 AGES = (1, 5, 12, 20)   # track ages (frames since detection) of the drift columns
 
 
-def synthetic(seed: int, motion: str, rates=None):
-    seq = make_sequence(seed=seed, num_frames=90, width=320, height=240, motion=motion,
+def synthetic(seed: int, motion: str, rates=None, size=(320, 240)):
+    seq = make_sequence(seed=seed, num_frames=90, width=size[0], height=size[1], motion=motion,
                         scene="boxes", noise=1.0, rates=rates if motion == "rotation" else None)
     return seq, [seq[i] for i in range(len(seq))]
 
@@ -198,12 +198,15 @@ def main() -> None:
                     metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
                     help="rates of the rotation-heavy walk instead of the preset's, e.g. "
                          "0.21 0.73 0.3 (TUM fr1/360's)")
+    ap.add_argument("--size", type=int, nargs=2, default=[320, 240],
+                    metavar=("WIDTH", "HEIGHT"),
+                    help="image size (same 70-degree field of view; default: the tests' 320 240)")
     ap.add_argument("--json", help="also write the rows as JSON here")
     args = ap.parse_args()
     rows = []
     print("# Monocular accuracy floor (`benches/monocular_floor.py`)\n")
     print(f"Machine: {platform.machine()}, Python {platform.python_version()}. Synthetic "
-          "320x240, 90 frames, room with boxes, noise 1 (the test suite's sequences). KLT "
+          f"{args.size[0]}x{args.size[1]}, 90 frames, room with boxes, noise 1 (the test suite's sequences). KLT "
           "columns: the default KLT matcher against ground truth (RMS per axis, median "
           "norm, robust σ = median / √(2 ln 2)). Floor: batch BA over all frames on ideal "
           "tracks with Gaussian noise σ ('σ used': the listed values and KLT's robust σ), "
@@ -215,7 +218,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for motion in args.motions:
         for seed in args.seeds:
-            seq, frames = synthetic(seed, motion, args.rotation_rates)
+            seq, frames = synthetic(seed, motion, args.rotation_rates, tuple(args.size))
             klt = klt_error(seq, frames)
             drift = " / ".join(f"{klt['median_px_by_age'][a]:.2f}"
                                if a in klt["median_px_by_age"] else "–" for a in AGES)
