@@ -88,6 +88,7 @@ def test_presets_and_overrides():
     dict(init__consistency_deg=-5.0), dict(init__consistency_refusals=2.5),
     dict(frontend__structure_ratio=-1.0),
     dict(init__hint_flow_px=-1.0), dict(init__hint_flow_px=float("nan")),
+    dict(init__multi_view_frames=-1), dict(init__multi_view_frames=2.5),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
@@ -507,6 +508,26 @@ def test_backward_placement_turns_frames_that_see_no_points():
     assert rel <= 0.02, f"ATE {100 * rel:.2f} % of the path"
 
 
+def test_multi_view_bootstrap_initialises_where_every_pair_stays_ambiguous():
+    # fr1/360-rate seed 0 at 640x480, default preset: the two-view candidates of every pair
+    # are 20-32 deg off the true translation direction and fit a third view equally well,
+    # so the bootstrap waits until its reference is lost, again and again (0 of 90 frames
+    # placed). The batch solve over frames 0-28 (init.multi_view_frames) is 9 deg off.
+    seq = make_sequence(seed=0, num_frames=90, width=640, height=480, motion="rotation",
+                        scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
+    frames = [seq[i] for i in range(40)]
+    _, _, off = _run(seq, frames)
+    assert not off.placed.any()
+    assert off.stats.get("multi_view_bootstraps", 0) == 0
+    _, results, res = _run(seq, frames, init__multi_view_frames=20)
+    _assert_finite_results(results)
+    assert res.stats["multi_view_bootstraps"] == 1
+    assert res.placed.all()
+    gt = seq.ground_truth[np.arange(len(frames))]
+    rel = ate(gt, res.trajectory, align="sim3").rmse / gt.path_length
+    assert rel <= 0.03, f"ATE {100 * rel:.2f} % of the path"
+
+
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "
                           "monocular tracker measured ATE 7.12 % of the path on this sequence "
                           "(session 12, OpenCV 5.1; 9.92 % in session 11, before "
@@ -515,7 +536,8 @@ def test_backward_placement_turns_frames_that_see_no_points():
                           "~2.3 px of translation parallax against ~0.5 px of KLT error; "
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "
                           "(benches/monocular_floor.py; docs/odometry.md, known "
-                          "limitations); not <= 1 %",
+                          "limitations); not <= 1 % (at 640x480 that floor is 0.27-0.80 %, "
+                          "but the tracker there is at 3.7-21 %: session 13)",
                    strict=False)
 def test_rotation_heavy_ate_within_1_percent(rotation_seq):
     res, rel = _accuracy(*rotation_seq)

@@ -184,6 +184,13 @@ class InitConfig:
     #: stays at zero motion, where it is reliable. 0: always the last pair's motion (a
     #: large value: never).
     hint_flow_px: float = 15.0
+    #: Where the planar test cannot decide between the two-view candidates, take the
+    #: motion of a batch bundle adjustment over every frame since the reference, started
+    #: from their chained rotation-only fits (mambavo.multiview): on rotation-dominant
+    #: motion the pair alone leaves the translation direction 20-30 deg off. Only with at
+    #: least this many frames since the reference (0: never): over a few frames the solve
+    #: has the pair's ambiguity too.
+    multi_view_frames: int = 0
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
@@ -194,6 +201,8 @@ class InitConfig:
         _integers(self, "rotation_refusals", "planar_decision_frames", "consistency_refusals")
         _positive(self, "planar_decision_frames")
         _non_negative(self, "hint_flow_px")
+        _integers(self, "multi_view_frames")
+        _non_negative(self, "multi_view_frames")
 
 
 @dataclass

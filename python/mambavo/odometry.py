@@ -840,6 +840,8 @@ class Odometry:
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)
+            if not tv.ok and 0 < ic.multi_view_frames <= rec.index - ref["rec"].index + 1:
+                tv = self._multi_view(ref, obs, j, common, tv)
         if not tv.ok:
             keep = np.ones(len(obs), bool)
             if tv.status == "success" and tv.inliers.any():
@@ -940,6 +942,42 @@ class Odometry:
                                                                 0) + 1
         return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri,
                               float(np.median(par[valid])), "success", False)
+
+    def _multi_view(self, ref, obs: Observations, j: np.ndarray, common: np.ndarray,
+                    tv: TwoViewOutcome) -> TwoViewOutcome:
+        """The bootstrap motion from every frame since the reference (``init.multi_view_frames``):
+        where the two-view candidates stay ambiguous, a batch bundle adjustment over the
+        reference, the pending frames and this one, started from their chained
+        rotation-only fits (:func:`mambavo.multiview.multi_view_motion`), gives the
+        reference-to-this-frame motion; it is taken when its triangulation of the pair
+        passes the two-view solver's own tests (parallax, point count). Returns ``tv``
+        unchanged otherwise."""
+        from .multiview import multi_view_motion
+
+        ic = self.config.init
+        ref_obs: Observations = ref["obs"]
+        pend = [p for p in ref["pending"] if p.obs is not None and p.index > ref["rec"].index]
+        frames = [ref_obs] + [p.obs for p in pend] + [obs]
+        mv = multi_view_motion([f.uv for f in frames], [f.ids for f in frames], self.K,
+                               min_common=self.config.tracking.min_inliers,
+                               min_points=ic.min_triangulated,
+                               huber_px=self.config.ba.huber_px)
+        self._stats["multi_view_solves"] = self._stats.get("multi_view_solves", 0) + 1
+        if mv is None or mv.status not in ("converged", "max_iterations"):
+            return tv
+        T = mv.T_cw[-1]
+        ci = np.nonzero(common)[0]
+        uv1, uv2 = ref_obs.uv[j[ci]], obs.uv[ci]
+        X, z1, z2, par, err = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)
+        valid = (z1 > 0) & (z2 > 0) & (err < 2 * ic.threshold_px)
+        tri = valid & (par >= 0.5 * ic.min_parallax_deg)
+        med = float(np.median(par[valid])) if valid.any() else 0.0
+        if tri.sum() < ic.min_triangulated or med < ic.min_parallax_deg or \
+                valid.sum() < 0.9 * len(ci):
+            return tv
+        self._stats["multi_view_bootstraps"] = self._stats.get("multi_view_bootstraps", 0) + 1
+        return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri, med,
+                              "success", False)
 
     def _bootstrap(self, rec, gray, colour, dmap, obs, j, common, tv) -> TrackResult:
         ref = self._init_ref

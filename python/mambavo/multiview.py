@@ -1,0 +1,108 @@
+"""Multi-frame bootstrap motion: batch bundle adjustment over a run of frames, started from
+their chained rotation-only fits.
+
+On rotation-dominant motion a pair of views separated by enough translation to triangulate
+shares few tracks, and the two-view solver's candidate motions (essential matrix and the
+homography's decomposition) fit the pair and a third view about equally well: their
+translation directions can be 20-30 degrees off the truth and apart from each other
+(synthetic fr1/360-rate walk at 640x480). All the frames in between see the same points
+with small baselines each; solved together they pin the translation far better. The
+problem is started as DPVO starts its first window: every camera centre at the reference's
+(zero translation), each camera turned by the chained rotation-only fits of consecutive
+frames, every point at one inverse depth in the frame that first sees it. From there the
+Levenberg-Marquardt bundle adjustment reaches the minimum that it reaches from the ground
+truth (measured: the same cost within 0.3 %).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .solvers import bundle_adjust
+from .vo_geometry import from_pose7, rotation_only_fit, to_pose7
+
+__all__ = ["MultiViewMotion", "multi_view_motion"]
+
+
+@dataclass
+class MultiViewMotion:
+    """Poses ``T_cw`` (F, 4, 4) of the frames, the first the identity, the translation
+    scaled so that the last camera centre is at distance 1; and what the solve did."""
+
+    T_cw: np.ndarray
+    points: int               # tracks seen in at least ``min_views`` frames
+    initial_cost: float       # all centres at the first one's: the rotation-only cost
+    final_cost: float
+    status: str               # bundle adjustment status, or "no_translation"
+    #: Largest angle (degrees) between a frame's solved rotation and its chained
+    #: rotation-only fit: how much rotation the solve traded for translation.
+    rotation_change_deg: float = 0.0
+
+
+def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
+                      *, min_views: int = 3, min_common: int = 8, min_points: int = 30,
+                      huber_px: float = 1.5, iterations: int = 50
+                      ) -> Optional[MultiViewMotion]:
+    """Relative poses of ``F`` frames from their tracks alone.
+
+    Args:
+        uvs, ids: per frame, the (N_k, 2) pixels and (N_k,) track ids of its observations
+            (a track id names one scene point in every frame that sees it).
+        K: pinhole ``[fx fy cx cy]``.
+        min_views: tracks seen in fewer frames are left out.
+        min_common: consecutive frames must share at least this many tracks (the chained
+            rotation-only fit).
+        min_points: fewer usable tracks than this: ``None``.
+        huber_px, iterations: of the bundle adjustment (first pose fixed; the scale is
+            left free and set afterwards).
+
+    Returns ``None`` when the frames do not chain or there are too few tracks, else a
+    :class:`MultiViewMotion`. Whether its translation is meaningful (parallax) is for the
+    caller to judge: on a pure rotation it fits noise.
+    """
+    if len(uvs) != len(ids) or len(uvs) < 3:
+        raise ValueError(f"uvs and ids must be two lists of the same length >= 3; got "
+                         f"{len(uvs)} and {len(ids)}")
+    K = np.asarray(K, np.float64)
+    F = len(uvs)
+    R = [np.eye(3)]
+    for k in range(1, F):
+        common, a, b = np.intersect1d(ids[k - 1], ids[k], return_indices=True)
+        if len(common) < max(min_common, 3):
+            return None
+        R.append(rotation_only_fit(uvs[k - 1][a], uvs[k][b], K) @ R[-1])
+    frame = np.concatenate([np.full(len(i), k) for k, i in enumerate(ids)])
+    track = np.concatenate([np.asarray(i) for i in ids])
+    pix = np.concatenate([np.asarray(u, np.float64) for u in uvs])
+    names, point, views = np.unique(track, return_inverse=True, return_counts=True)
+    keep = views[point] >= min_views
+    if int(np.sum(views >= min_views)) < min_points:
+        return None
+    frame, pix = frame[keep], pix[keep]
+    _, point = np.unique(track[keep], return_inverse=True)
+    # Host: the first frame that sees the point (the edges are in frame order).
+    first = np.full(point.max() + 1, -1)
+    first_edge = np.zeros(point.max() + 1, np.int64)
+    for e in range(len(point) - 1, -1, -1):
+        first[point[e]], first_edge[point[e]] = frame[e], e
+    poses = np.array([to_pose7(np.block([[r, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
+                      for r in R])
+    res = bundle_adjust(poses, K, point.astype(np.int64), frame.astype(np.int64), pix,
+                        n_fixed=1, huber=float(huber_px),
+                        inverse_depth=np.ones(len(first)), point_hosts=first.astype(np.int64),
+                        host_pixels=pix[first_edge], max_iterations=int(iterations))
+    T = from_pose7(np.asarray(res.poses_cw))     # the first stays the identity (fixed)
+    cos = [(np.trace(T[k, :3, :3] @ R[k].T) - 1.0) / 2.0 for k in range(F)]
+    turned = float(np.degrees(np.arccos(np.clip(min(cos), -1.0, 1.0))))
+    centre_last = -T[-1, :3, :3].T @ T[-1, :3, 3]
+    d = float(np.linalg.norm(centre_last))
+    if not np.isfinite(d) or d <= 1e-12:
+        return MultiViewMotion(T, int(len(first)), float(res.initial_cost),
+                               float(res.final_cost), "no_translation", turned)
+    T = T.copy()
+    T[:, :3, 3] /= d
+    return MultiViewMotion(T, int(len(first)), float(res.initial_cost), float(res.final_cost),
+                           str(res.status), turned)

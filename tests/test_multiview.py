@@ -1,0 +1,82 @@
+"""mambavo.multiview: the multi-frame bootstrap motion recovers known poses."""
+
+import numpy as np
+import pytest
+
+from mambavo.eval.transforms import rotation_angle
+from mambavo.multiview import multi_view_motion
+from mambavo.vo_geometry import invert
+
+
+K = np.array([320.0, 320.0, 319.5, 239.5])
+W, H = 640, 480
+
+
+def _yaw(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _turning_walk(frames=20, yaw_deg=1.5, step_m=0.01, noise_px=0.1, seed=0):
+    """A camera turning about its vertical axis while it steps sideways (rotation-
+    dominant: 1.5 deg of turn per 1 cm), seeing points 3-7 m away."""
+    rng = np.random.default_rng(seed)
+    T_wc = []
+    for k in range(frames):
+        T = np.eye(4)
+        T[:3, :3] = _yaw(np.radians(yaw_deg * k))
+        T[:3, 3] = [step_m * k, 0.0, 0.002 * k]
+        T_wc.append(T)
+    ang = rng.uniform(-0.9, 0.9 + np.radians(yaw_deg * frames), 3000)
+    dist = rng.uniform(3.0, 7.0, 3000)
+    X = np.stack([dist * np.sin(ang), rng.uniform(-1.5, 1.5, 3000), dist * np.cos(ang)], 1)
+    uvs, ids = [], []
+    for T in T_wc:
+        Xc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
+        z = Xc[:, 2]
+        u = K[0] * Xc[:, 0] / np.maximum(z, 1e-9) + K[2]
+        v = K[1] * Xc[:, 1] / np.maximum(z, 1e-9) + K[3]
+        vis = (z > 0.1) & (u > 0) & (u < W - 1) & (v > 0) & (v < H - 1)
+        uv = np.stack([u, v], 1)[vis] + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
+        uvs.append(uv)
+        ids.append(np.nonzero(vis)[0].astype(np.int64))
+    return np.array(T_wc), uvs, ids
+
+
+def _direction_error_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b),
+                                              -1.0, 1.0))))
+
+
+def test_recovers_the_poses_of_a_turning_walk():
+    T_wc, uvs, ids = _turning_walk()
+    mv = multi_view_motion(uvs, ids, K)
+    assert mv is not None and mv.status in ("converged", "max_iterations")
+    assert mv.final_cost < 0.05 * mv.initial_cost       # translation explains the tracks
+    T_rel = np.array([invert(T) @ T_wc[0] for T in T_wc])   # T_cw relative to frame 0
+    for k in range(len(T_wc)):
+        err = np.degrees(rotation_angle(mv.T_cw[k, :3, :3] @ T_rel[k, :3, :3].T))
+        assert err < 0.05, f"frame {k}: rotation {err:.3f} deg off"
+    c_est = np.array([-T[:3, :3].T @ T[:3, 3] for T in mv.T_cw])
+    c_true = np.array([-T[:3, :3].T @ T[:3, 3] for T in T_rel])
+    assert np.linalg.norm(c_est[-1]) == pytest.approx(1.0)
+    assert _direction_error_deg(c_est[-1], c_true[-1]) < 2.0
+    # The whole path up to the free scale: every centre within 3 % of the last one's length.
+    scale = np.linalg.norm(c_true[-1])
+    assert np.max(np.linalg.norm(c_est * scale - c_true, axis=1)) < 0.03 * scale
+
+
+def test_frames_that_do_not_chain_or_too_few_tracks_give_none():
+    _, uvs, ids = _turning_walk(frames=6)
+    broken = list(ids)
+    broken[3] = ids[3] + 100_000          # frame 3 shares no track with its neighbours
+    assert multi_view_motion(uvs, broken, K) is None
+    assert multi_view_motion(uvs, ids, K, min_points=10**6) is None
+
+
+def test_bad_input_is_a_value_error():
+    _, uvs, ids = _turning_walk(frames=4)
+    with pytest.raises(ValueError, match="uvs and ids"):
+        multi_view_motion(uvs[:2], ids[:2], K)
+    with pytest.raises(ValueError, match="uvs and ids"):
+        multi_view_motion(uvs, ids[:3], K)
