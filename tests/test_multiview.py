@@ -80,3 +80,43 @@ def test_bad_input_is_a_value_error():
         multi_view_motion(uvs[:2], ids[:2], K)
     with pytest.raises(ValueError, match="uvs and ids"):
         multi_view_motion(uvs, ids[:3], K)
+
+
+def test_several_starts_escape_the_local_minimum_where_translation_stands_in_for_rotation():
+    # Real KLT tracks of the synthetic fr1/360-rate walk, seed 3 at 640x480, frames 0-23.
+    # From the zero-translation start alone the solve ends with the last centre 47 deg off
+    # (cost 1078); from the seven starts it keeps the lower minimum, 2 deg off (cost 781).
+    cv2 = pytest.importorskip("cv2")
+    from mambavo.config import Config
+    from mambavo.data.synthetic import make_sequence
+    from mambavo.frontends import Observations, make_matcher
+    from mambavo.multiview import DEFAULT_STARTS
+
+    seq = make_sequence(seed=3, num_frames=90, width=640, height=480, motion="rotation",
+                        scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
+    matcher = make_matcher(Config.from_preset("default").frontend)
+
+    def gray(i):
+        return cv2.cvtColor(seq[i].image, cv2.COLOR_RGB2GRAY)
+
+    first = matcher.track(gray(0))
+    matcher.accept()
+    obs = [Observations.concat(first, matcher.make_keyframe())]
+    for i in range(1, 24):
+        obs.append(matcher.track(gray(i)))
+        matcher.accept()
+    T_rel = invert(seq.ground_truth.matrices[23]) @ seq.ground_truth.matrices[0]
+    c_true = -T_rel[:3, :3].T @ T_rel[:3, 3]
+    K_seq = np.asarray(seq.camera.intrinsics, float)
+
+    def solve(starts):
+        mv = multi_view_motion([o.uv for o in obs], [o.ids for o in obs], K_seq,
+                               starts=starts)
+        assert mv is not None
+        return mv, _direction_error_deg(-mv.T_cw[-1, :3, :3].T @ mv.T_cw[-1, :3, 3], c_true)
+
+    one, err_one = solve(DEFAULT_STARTS[:1])
+    every, err_every = solve(DEFAULT_STARTS)
+    assert err_one > 20.0
+    assert err_every < 5.0
+    assert every.final_cost < 0.9 * one.final_cost

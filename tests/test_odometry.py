@@ -300,12 +300,15 @@ def test_frames_before_a_replaced_reference_are_placed_backwards():
     # never gives a decidable pair (the planar ambiguity), is replaced at frame 25 once its
     # tracks run out, and the map starts from 25 -> 38. The 25 frames before it used to be
     # left unplaced (measured: 65/90 placed, ATE 7.9 % of the path with them pinned to the
-    # first placed pose); placed backwards from the map they end at 1.3 %.
+    # first placed pose); placed backwards from the map they end at 1.3 %. Since session 13
+    # the multi-frame bootstrap decides that first reference at frame 23 (1.72 % against
+    # 1.16 % for this path on the current code); it is off here to keep the replaced
+    # reference this test is about.
     seq = make_sequence(seed=0, num_frames=90, width=320, height=240, motion="rotation",
                         scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
     frames = [seq[i] for i in range(len(seq))]
     odo, results, res = _run(seq, frames, frontend__anchor_refine=True,
-                             frontend__anchor_warp="affine")
+                             frontend__anchor_warp="affine", init__multi_view_frames=0)
     _assert_finite_results(results)
     (boot,) = res.stats["bootstraps"]
     assert boot["reference"] >= 20
@@ -512,14 +515,14 @@ def test_multi_view_bootstrap_initialises_where_every_pair_stays_ambiguous():
     # fr1/360-rate seed 0 at 640x480, default preset: the two-view candidates of every pair
     # are 20-32 deg off the true translation direction and fit a third view equally well,
     # so the bootstrap waits until its reference is lost, again and again (0 of 90 frames
-    # placed). The batch solve over frames 0-28 (init.multi_view_frames) is 9 deg off.
+    # placed without init.multi_view_frames). The batch solve over frames 0-28 is 9 deg off.
     seq = make_sequence(seed=0, num_frames=90, width=640, height=480, motion="rotation",
                         scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3))
     frames = [seq[i] for i in range(40)]
-    _, _, off = _run(seq, frames)
+    _, _, off = _run(seq, frames, init__multi_view_frames=0)
     assert not off.placed.any()
     assert off.stats.get("multi_view_bootstraps", 0) == 0
-    _, results, res = _run(seq, frames, init__multi_view_frames=20)
+    _, results, res = _run(seq, frames)
     _assert_finite_results(results)
     assert res.stats["multi_view_bootstraps"] == 1
     assert res.placed.all()

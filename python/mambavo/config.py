@@ -187,10 +187,11 @@ class InitConfig:
     #: Where the planar test cannot decide between the two-view candidates, take the
     #: motion of a batch bundle adjustment over every frame since the reference, started
     #: from their chained rotation-only fits (mambavo.multiview): on rotation-dominant
-    #: motion the pair alone leaves the translation direction 20-30 deg off. Only with at
-    #: least this many frames since the reference (0: never): over a few frames the solve
-    #: has the pair's ambiguity too.
-    multi_view_frames: int = 0
+    #: motion the pair alone leaves the translation direction 20-30 deg off. Only once the
+    #: reference is this many frames old (0: never): over fewer frames the solve has the
+    #: pair's ambiguity too (at 10, with one start only: 50-70 deg off on two of ten
+    #: seeds; docs/odometry.md, known limitations, item 12).
+    multi_view_frames: int = 20
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")

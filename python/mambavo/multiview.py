@@ -9,9 +9,10 @@ translation directions can be 20-30 degrees off the truth and apart from each ot
 with small baselines each; solved together they pin the translation far better. The
 problem is started as DPVO starts its first window: every camera centre at the reference's
 (zero translation), each camera turned by the chained rotation-only fits of consecutive
-frames, every point at one inverse depth in the frame that first sees it. From there the
-Levenberg-Marquardt bundle adjustment reaches the minimum that it reaches from the ground
-truth (measured: the same cost within 0.3 %).
+frames, every point at one inverse depth in the frame that first sees it; and again from
+six small constant-velocity translations along the camera axes, since from the first start
+alone the solve can end in a local minimum where translation stands in for rotation. The
+lowest final cost is kept.
 """
 
 from __future__ import annotations
@@ -24,7 +25,16 @@ import numpy as np
 from .solvers import bundle_adjust
 from .vo_geometry import from_pose7, rotation_only_fit, to_pose7
 
-__all__ = ["MultiViewMotion", "multi_view_motion"]
+__all__ = ["MultiViewMotion", "multi_view_motion", "DEFAULT_STARTS"]
+
+#: Starting centre of the last frame (the reference's inverse depths are 1): all at the
+#: reference, then 0.05 (about 3 deg of parallax at depth 1) along each camera axis. From
+#: the first alone the solve can end in a local minimum where translation stands in for
+#: rotation (synthetic fr1/360-rate seed 3 at 640x480: cost 280.6 and the direction 48 deg
+#: off, where the start at the ground truth ends at 214.5 and 1.1 deg); the lowest final
+#: cost of the seven is kept.
+DEFAULT_STARTS = tuple([np.zeros(3)] + [sign * 0.05 * axis for axis in np.eye(3)
+                                         for sign in (1.0, -1.0)])
 
 
 @dataclass
@@ -34,7 +44,7 @@ class MultiViewMotion:
 
     T_cw: np.ndarray
     points: int               # tracks seen in at least ``min_views`` frames
-    initial_cost: float       # all centres at the first one's: the rotation-only cost
+    initial_cost: float       # at the start that ended lowest
     final_cost: float
     status: str               # bundle adjustment status, or "no_translation"
     #: Largest angle (degrees) between a frame's solved rotation and its chained
@@ -44,8 +54,8 @@ class MultiViewMotion:
 
 def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
                       *, min_views: int = 3, min_common: int = 8, min_points: int = 30,
-                      huber_px: float = 1.5, iterations: int = 50
-                      ) -> Optional[MultiViewMotion]:
+                      huber_px: float = 1.5, iterations: int = 50, min_active: float = 0.9,
+                      starts: Sequence = DEFAULT_STARTS) -> Optional[MultiViewMotion]:
     """Relative poses of ``F`` frames from their tracks alone.
 
     Args:
@@ -58,8 +68,12 @@ def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
         min_points: fewer usable tracks than this: ``None``.
         huber_px, iterations: of the bundle adjustment (first pose fixed; the scale is
             left free and set afterwards).
+        min_active: the share of the edges a solve must keep in front of the cameras.
+        starts: the last frame's starting centres (see :data:`DEFAULT_STARTS`); the solve
+            runs from each, and the lowest final cost is kept.
 
-    Returns ``None`` when the frames do not chain or there are too few tracks, else a
+    Returns ``None`` when the frames do not chain, there are too few tracks or no solve
+    keeps ``min_active`` of the edges in front of the cameras, else a
     :class:`MultiViewMotion`. Whether its translation is meaningful (parallax) is for the
     caller to judge: on a pure rotation it fits noise.
     """
@@ -88,12 +102,29 @@ def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
     first_edge = np.zeros(point.max() + 1, np.int64)
     for e in range(len(point) - 1, -1, -1):
         first[point[e]], first_edge[point[e]] = frame[e], e
-    poses = np.array([to_pose7(np.block([[r, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]))
-                      for r in R])
-    res = bundle_adjust(poses, K, point.astype(np.int64), frame.astype(np.int64), pix,
-                        n_fixed=1, huber=float(huber_px),
-                        inverse_depth=np.ones(len(first)), point_hosts=first.astype(np.int64),
-                        host_pixels=pix[first_edge], max_iterations=int(iterations))
+    results = []
+    for start in starts:
+        start = np.asarray(start, np.float64).reshape(3)
+        # Centres moving at constant velocity along ``start`` from the reference's (zero:
+        # all at the reference's), the rotations those of the chain: T_cw = [R | -R c].
+        poses = np.array([to_pose7(np.block([[r, (-r @ (start * k / (F - 1)))[:, None]],
+                                             [np.zeros((1, 3)), 1.0]]))
+                          for k, r in enumerate(R)])
+        res = bundle_adjust(poses, K, point.astype(np.int64), frame.astype(np.int64), pix,
+                            n_fixed=1, huber=float(huber_px),
+                            inverse_depth=np.ones(len(first)),
+                            point_hosts=first.astype(np.int64),
+                            host_pixels=pix[first_edge], max_iterations=int(iterations))
+        if np.isfinite(res.final_cost):
+            results.append(res)
+    # A start can also end with points behind the cameras, whose edges the solver masks and
+    # no longer counts: compare costs only among the solves that keep (nearly) every edge.
+    most = max((int(np.sum(r.active)) for r in results), default=0)
+    results = [r for r in results if np.sum(r.active) >= max(min_active * len(point),
+                                                               0.99 * most)]
+    if not results:
+        return None
+    res = min(results, key=lambda r: r.final_cost)
     T = from_pose7(np.asarray(res.poses_cw))     # the first stays the identity (fixed)
     cos = [(np.trace(T[k, :3, :3] @ R[k].T) - 1.0) / 2.0 for k in range(F)]
     turned = float(np.degrees(np.arccos(np.clip(min(cos), -1.0, 1.0))))
