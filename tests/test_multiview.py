@@ -5,7 +5,7 @@ import pytest
 
 from mambavo.eval.transforms import rotation_angle
 from mambavo.multiview import multi_view_motion
-from mambavo.vo_geometry import invert
+from mambavo.vo_geometry import invert, project
 
 
 K = np.array([320.0, 320.0, 319.5, 239.5])
@@ -32,12 +32,10 @@ def _turning_walk(frames=20, yaw_deg=1.5, step_m=0.01, noise_px=0.1, seed=0):
     X = np.stack([dist * np.sin(ang), rng.uniform(-1.5, 1.5, 3000), dist * np.cos(ang)], 1)
     uvs, ids = [], []
     for T in T_wc:
-        Xc = X @ invert(T)[:3, :3].T + invert(T)[:3, 3]
-        z = Xc[:, 2]
-        u = K[0] * Xc[:, 0] / np.maximum(z, 1e-9) + K[2]
-        v = K[1] * Xc[:, 1] / np.maximum(z, 1e-9) + K[3]
+        uv, z = project(invert(T), X, K)
+        u, v = uv[:, 0], uv[:, 1]
         vis = (z > 0.1) & (u > 0) & (u < W - 1) & (v > 0) & (v < H - 1)
-        uv = np.stack([u, v], 1)[vis] + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
+        uv = uv[vis] + rng.normal(0.0, noise_px, (int(vis.sum()), 2))
         uvs.append(uv)
         ids.append(np.nonzero(vis)[0].astype(np.int64))
     return np.array(T_wc), uvs, ids

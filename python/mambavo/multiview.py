@@ -47,9 +47,6 @@ class MultiViewMotion:
     initial_cost: float       # at the start that ended lowest
     final_cost: float
     status: str               # bundle adjustment status, or "no_translation"
-    #: Largest angle (degrees) between a frame's solved rotation and its chained
-    #: rotation-only fit: how much rotation the solve traded for translation.
-    rotation_change_deg: float = 0.0
 
 
 def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
@@ -91,17 +88,14 @@ def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
     frame = np.concatenate([np.full(len(i), k) for k, i in enumerate(ids)])
     track = np.concatenate([np.asarray(i) for i in ids])
     pix = np.concatenate([np.asarray(u, np.float64) for u in uvs])
-    names, point, views = np.unique(track, return_inverse=True, return_counts=True)
-    keep = views[point] >= min_views
+    _, point, views = np.unique(track, return_inverse=True, return_counts=True)
     if int(np.sum(views >= min_views)) < min_points:
         return None
+    keep = views[point] >= min_views
     frame, pix = frame[keep], pix[keep]
-    _, point = np.unique(track[keep], return_inverse=True)
     # Host: the first frame that sees the point (the edges are in frame order).
-    first = np.full(point.max() + 1, -1)
-    first_edge = np.zeros(point.max() + 1, np.int64)
-    for e in range(len(point) - 1, -1, -1):
-        first[point[e]], first_edge[point[e]] = frame[e], e
+    _, first_edge, point = np.unique(track[keep], return_index=True, return_inverse=True)
+    first = frame[first_edge]
     results = []
     for start in starts:
         start = np.asarray(start, np.float64).reshape(3)
@@ -126,14 +120,11 @@ def multi_view_motion(uvs: Sequence[np.ndarray], ids: Sequence[np.ndarray], K,
         return None
     res = min(results, key=lambda r: r.final_cost)
     T = from_pose7(np.asarray(res.poses_cw))     # the first stays the identity (fixed)
-    cos = [(np.trace(T[k, :3, :3] @ R[k].T) - 1.0) / 2.0 for k in range(F)]
-    turned = float(np.degrees(np.arccos(np.clip(min(cos), -1.0, 1.0))))
-    centre_last = -T[-1, :3, :3].T @ T[-1, :3, 3]
-    d = float(np.linalg.norm(centre_last))
-    if not np.isfinite(d) or d <= 1e-12:
-        return MultiViewMotion(T, int(len(first)), float(res.initial_cost),
-                               float(res.final_cost), "no_translation", turned)
-    T = T.copy()
-    T[:, :3, 3] /= d
-    return MultiViewMotion(T, int(len(first)), float(res.initial_cost), float(res.final_cost),
-                           str(res.status), turned)
+    d = float(np.linalg.norm(T[-1, :3, 3]))      # = the last centre's distance
+    status = str(res.status)
+    if np.isfinite(d) and d > 1e-12:
+        T[:, :3, 3] /= d
+    else:
+        status = "no_translation"
+    return MultiViewMotion(T, len(first), float(res.initial_cost), float(res.final_cost),
+                           status)

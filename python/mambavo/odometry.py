@@ -31,6 +31,7 @@ from .eval.trajectory import Trajectory
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
+from .multiview import multi_view_motion
 from .vo_geometry import (TwoViewOutcome, apply_homography, from_pose7, interpolate_pose,
                           invert, orthonormalise, rotation_flows, rotation_homography,
                           rotation_only_fit, sampson_distance,
@@ -840,7 +841,7 @@ class Odometry:
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)
-            if not tv.ok and 0 < ic.multi_view_frames <= rec.index - ref["rec"].index + 1:
+            if not tv.ok and 0 < ic.multi_view_frames <= age + 1:
                 tv = self._multi_view(ref, obs, j, common, tv)
         if not tv.ok:
             keep = np.ones(len(obs), bool)
@@ -892,7 +893,7 @@ class Odometry:
         ci = np.nonzero(common)[0]
         uv1, uv2 = ref_obs.uv[j[ci]], obs.uv[ci]
         cands = two_view_candidates(uv1, uv2, self.K, ic.threshold_px, 2 * ic.threshold_px)
-        pend = [p for p in ref["pending"] if p.obs is not None and p.index > ref["rec"].index]
+        pend = self._frames_since_reference(ref)
         if len(cands) < 2 or len(pend) < 2:
             return tv
         probes = [pend[len(pend) // 3], pend[(2 * len(pend)) // 3]]
@@ -935,13 +936,29 @@ class Odometry:
             return tv
         T, X, valid = cands[order[0]]
         par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
-        tri = valid & (par >= 0.5 * ic.min_parallax_deg)
-        if tri.sum() < ic.min_triangulated:
+        out = self._motion_outcome(T, X, valid, par)
+        if out is None:
             return tv
         self._stats["planar_disambiguations"] = self._stats.get("planar_disambiguations",
                                                                 0) + 1
-        return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri,
-                              float(np.median(par[valid])), "success", False)
+        return out
+
+    def _frames_since_reference(self, ref) -> List[_Frame]:
+        """The pending frames after the bootstrap reference that still hold tracks."""
+        return [p for p in ref["pending"] if p.obs is not None and p.index > ref["rec"].index]
+
+    def _motion_outcome(self, T: np.ndarray, X: np.ndarray, valid: np.ndarray,
+                        par: np.ndarray) -> Optional[TwoViewOutcome]:
+        """An initialising outcome for the motion ``T`` chosen outside the two-view solver
+        (points ``X`` in the reference camera, ``valid`` pairs, ``par`` their parallax in
+        degrees), or ``None`` when too few points reach half the parallax threshold."""
+        ic = self.config.init
+        tri = valid & (par >= 0.5 * ic.min_parallax_deg)
+        if tri.sum() < ic.min_triangulated:
+            return None
+        med = float(np.median(par[valid]))
+        return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri, med,
+                              "success", False)
 
     def _multi_view(self, ref, obs: Observations, j: np.ndarray, common: np.ndarray,
                     tv: TwoViewOutcome) -> TwoViewOutcome:
@@ -952,11 +969,9 @@ class Odometry:
         reference-to-this-frame motion; it is taken when its triangulation of the pair
         passes the two-view solver's own tests (parallax, point count). Returns ``tv``
         unchanged otherwise."""
-        from .multiview import multi_view_motion
-
         ic = self.config.init
         ref_obs: Observations = ref["obs"]
-        pend = [p for p in ref["pending"] if p.obs is not None and p.index > ref["rec"].index]
+        pend = self._frames_since_reference(ref)
         frames = [ref_obs] + [p.obs for p in pend] + [obs]
         mv = multi_view_motion([f.uv for f in frames], [f.ids for f in frames], self.K,
                                min_common=self.config.tracking.min_inliers,
@@ -970,14 +985,13 @@ class Odometry:
         uv1, uv2 = ref_obs.uv[j[ci]], obs.uv[ci]
         X, z1, z2, par, err = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)
         valid = (z1 > 0) & (z2 > 0) & (err < 2 * ic.threshold_px)
-        tri = valid & (par >= 0.5 * ic.min_parallax_deg)
-        med = float(np.median(par[valid])) if valid.any() else 0.0
-        if tri.sum() < ic.min_triangulated or med < ic.min_parallax_deg or \
-                valid.sum() < 0.9 * len(ci):
+        if valid.sum() < 0.9 * len(ci):
+            return tv
+        out = self._motion_outcome(T, X, valid, par)
+        if out is None or out.parallax_deg < ic.min_parallax_deg:
             return tv
         self._stats["multi_view_bootstraps"] = self._stats.get("multi_view_bootstraps", 0) + 1
-        return TwoViewOutcome(True, T, valid, np.where(tri[:, None], X, np.nan), tri, med,
-                              "success", False)
+        return out
 
     def _bootstrap(self, rec, gray, colour, dmap, obs, j, common, tv) -> TrackResult:
         ref = self._init_ref
