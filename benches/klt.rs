@@ -70,7 +70,7 @@ fn bench(c: &mut Criterion) {
         let anchors = vec![anchor; groups];
         let params = RefineParams::default();
         g.bench_with_input(BenchmarkId::new(format!("refine_tracks_{groups}_anchors"), n), &n, |b, _| {
-            b.iter(|| black_box(refine_tracks(&anchors, &current, &anchor_of, &src, &guess, 8, &params).unwrap()))
+            b.iter(|| black_box(refine_tracks(&anchors, &current, &anchor_of, &src, &guess, 8, None, &params).unwrap()))
         });
     }
     g.finish();

@@ -129,32 +129,101 @@ fn mean_std(v: &[f32]) -> (f32, f32) {
     (m as f32, ((ss / n - m * m).max(0.0).sqrt() as f32).max(1e-3))
 }
 
-/// One track: `a` its anchor pixel, `ainv` the row-major 2 x 2 map from current-frame
-/// offsets to anchor offsets, `guess` the chained estimate. None when it fails.
+/// How a track's anchor patch is resampled into the current frame's geometry: the anchor
+/// offset of the template pixel at offset `q` from the track in the current frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PatchWarp {
+    /// `M q`: `M` (row-major 2 x 2) the local affine motion's map from current-frame
+    /// offsets to anchor offsets.
+    Linear([f64; 4]),
+    /// `M q + (H(g + q) - H(g) - J q)`: `M` (`lin`) as in `Linear`, plus what the
+    /// homography `hinv` (row-major 3 x 3, current-frame pixels to anchor pixels: the
+    /// camera's rotation between the two, `K R^T K^-1`) has beyond its first-order part
+    /// `J` at the chained estimate `g`. Under rotation the image motion is projective:
+    /// across a 21-pixel window its second-order part reaches a tenth of a pixel after
+    /// 40 degrees of turn, which an affine warp leaves as a bias of the registration; the
+    /// first-order part stays the neighbours' fit, which also holds the parallax.
+    Projective { hinv: [f64; 9], lin: [f64; 4] },
+}
+
+/// One track: `a` its anchor pixel, `warp` the anchor patch's warp, `guess` the chained
+/// estimate. None when it fails.
 ///
 /// Both windows are normalised to mean 128 and standard deviation 40 over the window
 /// itself, the current one at every iteration (the statistics then always cover the same
 /// part of the scene as the template's); the update uses running sums, so the
 /// normalisation costs one pass.
-fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], ainv: [f64; 4], guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<[f64; 2]> {
+fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &PatchWarp, guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<[f64; 2]> {
     let hw = (p.win / 2) as isize;
     let e = hw + 1; // one more pixel around the window for the gradients
     let side = (2 * e + 1) as usize;
     let (ax, ay) = (a[0] as f32, a[1] as f32);
-    let m = ainv.map(|v| v as f32);
     sc.patch.clear();
-    // The affine map's extremes over the square are at its corners: when they (and the
-    // next pixel) are inside the anchor, no sample needs the border.
     let ef = e as f32;
-    let (rx, ry) = ((m[0].abs() + m[1].abs()) * ef, (m[2].abs() + m[3].abs()) * ef);
-    let inside_anchor = (ax - rx).floor() >= 1.0 && (ay - ry).floor() >= 1.0
-        && (ax + rx).floor() + 2.0 < anchor.width as f32 && (ay + ry).floor() + 2.0 < anchor.height as f32;
-    for r in -e..=e {
-        let qy = r as f32;
-        for c in -e..=e {
-            let qx = c as f32;
-            let (x, y) = (ax + m[0] * qx + m[1] * qy, ay + m[2] * qx + m[3] * qy);
-            sc.patch.push(if inside_anchor { anchor.bilinear_inside(x, y) } else { anchor.bilinear(x, y) });
+    let inside = |lo: [f32; 2], hi: [f32; 2]| {
+        lo[0].floor() >= 1.0 && lo[1].floor() >= 1.0 && hi[0].floor() + 2.0 < anchor.width as f32 && hi[1].floor() + 2.0 < anchor.height as f32
+    };
+    match *warp {
+        PatchWarp::Linear(ainv) => {
+            let m = ainv.map(|v| v as f32);
+            // The affine map's extremes over the square are at its corners: when they (and
+            // the next pixel) are inside the anchor, no sample needs the border.
+            let (rx, ry) = ((m[0].abs() + m[1].abs()) * ef, (m[2].abs() + m[3].abs()) * ef);
+            let inside_anchor = inside([ax - rx, ay - ry], [ax + rx, ay + ry]);
+            for r in -e..=e {
+                let qy = r as f32;
+                for c in -e..=e {
+                    let qx = c as f32;
+                    let (x, y) = (ax + m[0] * qx + m[1] * qy, ay + m[2] * qx + m[3] * qy);
+                    sc.patch.push(if inside_anchor { anchor.bilinear_inside(x, y) } else { anchor.bilinear(x, y) });
+                }
+            }
+        }
+        PatchWarp::Projective { hinv: hm, lin } => {
+            // h(q) = H [g + q, 1] is linear in q; the offset is L (h(q)/h_z(q) - h(0)/h_z(0)).
+            let hg = [
+                hm[0] * guess[0] + hm[1] * guess[1] + hm[2],
+                hm[3] * guess[0] + hm[4] * guess[1] + hm[5],
+                hm[6] * guess[0] + hm[7] * guess[1] + hm[8],
+            ];
+            if !(hg.iter().all(|v| v.is_finite()) && hg[2] > 0.0) {
+                return None;
+            }
+            let p0 = [hg[0] / hg[2], hg[1] / hg[2]];
+            // The homography's Jacobian at g: its first-order part, which `lin` replaces.
+            let jac = [
+                (hm[0] - p0[0] * hm[6]) / hg[2],
+                (hm[1] - p0[0] * hm[7]) / hg[2],
+                (hm[3] - p0[1] * hm[6]) / hg[2],
+                (hm[4] - p0[1] * hm[7]) / hg[2],
+            ];
+            let offset = |qx: f64, qy: f64| -> Option<[f32; 2]> {
+                let hz = hg[2] + hm[6] * qx + hm[7] * qy;
+                if hz <= 0.0 {
+                    return None;
+                }
+                let (dx, dy) = ((hg[0] + hm[0] * qx + hm[1] * qy) / hz - p0[0], (hg[1] + hm[3] * qx + hm[4] * qy) / hz - p0[1]);
+                let (rx, ry) = (dx - jac[0] * qx - jac[1] * qy, dy - jac[2] * qx - jac[3] * qy);
+                Some([(lin[0] * qx + lin[1] * qy + rx) as f32, (lin[2] * qx + lin[3] * qy + ry) as f32])
+            };
+            // A homography maps the square onto a convex quadrilateral (h_z > 0 over it):
+            // its extremes are at the corners.
+            let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+            for (qx, qy) in [(-ef, -ef), (ef, -ef), (-ef, ef), (ef, ef)] {
+                let o = offset(qx as f64, qy as f64)?;
+                for k in 0..2 {
+                    lo[k] = lo[k].min(o[k]);
+                    hi[k] = hi[k].max(o[k]);
+                }
+            }
+            let inside_anchor = inside([ax + lo[0], ay + lo[1]], [ax + hi[0], ay + hi[1]]);
+            for r in -e..=e {
+                for c in -e..=e {
+                    let o = offset(c as f64, r as f64)?;
+                    let (x, y) = (ax + o[0], ay + o[1]);
+                    sc.patch.push(if inside_anchor { anchor.bilinear_inside(x, y) } else { anchor.bilinear(x, y) });
+                }
+            }
         }
     }
     let t = |r: isize, c: isize| sc.patch[((r + e) as usize) * side + (c + e) as usize];
@@ -269,13 +338,21 @@ fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&st
 }
 
 /// The per-track refinement of validated rows, parallel over tracks.
-fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<[f64; 2]>> {
+fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], warps: &[PatchWarp], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<[f64; 2]>> {
     (0..anchor_uv.len())
         .into_par_iter()
         .map_init(Scratch::default, |scratch, i| {
-            let finite = anchor_uv[i].iter().chain(&ainv[i]).chain(&guess[i]).all(|v| v.is_finite());
+            let coefficients: &[f64] = match &warps[i] {
+                PatchWarp::Linear(m) => m,
+                PatchWarp::Projective { lin, .. } => lin,
+            };
+            let hinv_finite = match &warps[i] {
+                PatchWarp::Projective { hinv, .. } => hinv.iter().all(|v| v.is_finite()),
+                PatchWarp::Linear(_) => true,
+            };
+            let finite = hinv_finite && anchor_uv[i].iter().chain(coefficients).chain(&guess[i]).all(|v| v.is_finite());
             if finite {
-                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], ainv[i], guess[i], params, scratch)
+                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], &warps[i], guess[i], params, scratch)
             } else {
                 None
             }
@@ -290,7 +367,8 @@ fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], 
 /// an estimate that leaves the search range.
 pub fn refine_affine(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
     check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("ainv", ainv.len()), ("guess", guess.len())], params)?;
-    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, ainv, guess, params))
+    let warps: Vec<PatchWarp> = ainv.iter().map(|&m| PatchWarp::Linear(m)).collect();
+    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, &warps, guess, params))
 }
 
 /// A uniform grid over 2-D points (the finite ones) for exact k-nearest-neighbour queries,
@@ -460,7 +538,12 @@ pub fn local_affines(src: &[[f64; 2]], dst: &[[f64; 2]], k: usize) -> Vec<[f64; 
 /// The tracks of one frame against all their anchor images, as [`refine_affine`], with
 /// the local affine motion of each track fitted over its `neighbours` nearest tracks of the
 /// same anchor image ([`local_affines`]).
-pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+///
+/// With `homographies` (one per anchor image: current-frame pixels to anchor pixels, e.g.
+/// the rotation between them) each patch's warp also has its anchor's homography beyond
+/// first order ([`PatchWarp::Projective`]).
+#[allow(clippy::too_many_arguments)]
+pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, homographies: Option<&[[f64; 9]]>, params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
     check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("guess", guess.len())], params)?;
     if neighbours < 3 {
         return Err(Error::invalid("neighbours", format!("an integer >= 3, got {neighbours}")));
@@ -468,6 +551,14 @@ pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[us
     let mut groups: Vec<Vec<usize>> = vec![Vec::new(); anchors.len()];
     for (i, &a) in anchor_of.iter().enumerate() {
         groups[a].push(i);
+    }
+    if let Some(hs) = homographies {
+        if hs.len() != anchors.len() {
+            return Err(Error::invalid("homographies", format!("one per anchor image ({}), got {}", anchors.len(), hs.len())));
+        }
+        if let Some(k) = hs.iter().position(|h| !h.iter().all(|v| v.is_finite())) {
+            return Err(Error::invalid("homographies", format!("finite values; entry {k} is not")));
+        }
     }
     let fits: Vec<Vec<[f64; 4]>> = groups
         .par_iter()
@@ -477,14 +568,18 @@ pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[us
             local_affines(&src, &dst, neighbours)
         })
         .collect();
-    let mut ainv = vec![[1.0, 0.0, 0.0, 1.0]; anchor_uv.len()];
-    for (idx, fit) in groups.iter().zip(fits) {
+    let mut warps = vec![PatchWarp::Linear([1.0, 0.0, 0.0, 1.0]); anchor_uv.len()];
+    for (a, (idx, fit)) in groups.iter().zip(fits).enumerate() {
         for (&i, m) in idx.iter().zip(fit) {
             let det = m[0] * m[3] - m[1] * m[2];
-            ainv[i] = [m[3] / det, -m[1] / det, -m[2] / det, m[0] / det];
+            let lin = [m[3] / det, -m[1] / det, -m[2] / det, m[0] / det];
+            warps[i] = match homographies {
+                Some(hs) => PatchWarp::Projective { hinv: hs[a], lin },
+                None => PatchWarp::Linear(lin),
+            };
         }
     }
-    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, &ainv, guess, params))
+    Ok(refine_rows(anchors, current, anchor_of, anchor_uv, &warps, guess, params))
 }
 
 #[cfg(test)]
@@ -536,6 +631,83 @@ mod tests {
             let o = o.expect("refined");
             let e = ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt();
             assert!(e < 0.03, "error {e} px at {t:?}");
+        }
+    }
+
+    /// The reference pattern of [`texture`] seen through a homography: pixel x of the
+    /// image shows the pattern at `hinv(x)` (row-major 3 x 3).
+    fn texture_through(w: usize, h: usize, hinv: &[f64; 9]) -> Vec<u8> {
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let mut out = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (px, py) = (x as f64, y as f64);
+                let z = hinv[6] * px + hinv[7] * py + hinv[8];
+                let (u, v) = ((hinv[0] * px + hinv[1] * py + hinv[2]) / z - cx, (hinv[3] * px + hinv[4] * py + hinv[5]) / z - cy);
+                let f = 0.5 + 0.2 * (u * 0.21).sin() * (v * 0.17).cos() + 0.15 * ((u + v) * 0.13).sin() + 0.1 * (u * 0.07 - v * 0.11).cos();
+                out[y * w + x] = (255.0 * f).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+
+    /// `K R_y(angle) K^-1` (row-major) of a camera turning about its y axis.
+    fn yaw_homography(f: f64, c: [f64; 2], angle: f64) -> [f64; 9] {
+        let k = nalgebra::Matrix3::new(f, 0.0, c[0], 0.0, f, c[1], 0.0, 0.0, 1.0);
+        let (s, co) = angle.sin_cos();
+        let r = nalgebra::Matrix3::new(co, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, co);
+        let h = k * r * k.try_inverse().unwrap();
+        let h = h / h[(2, 2)];
+        std::array::from_fn(|i| h[(i / 3, i % 3)])
+    }
+
+    fn apply(h: &[f64; 9], p: [f64; 2]) -> [f64; 2] {
+        let z = h[6] * p[0] + h[7] * p[1] + h[8];
+        [(h[0] * p[0] + h[1] * p[1] + h[2]) / z, (h[3] * p[0] + h[4] * p[1] + h[5]) / z]
+    }
+
+    #[test]
+    fn the_rotation_homography_removes_the_bias_of_an_affine_warp_under_a_turn() {
+        // A camera turning by 25 degrees (f = 150 px): the image motion is projective, and
+        // the best affine warp at each track (the homography's Jacobian there) leaves its
+        // second-order part over the window.
+        let (w, h) = (320, 240);
+        let (f, c) = (150.0, [160.0, 120.0]);
+        let hinv = yaw_homography(f, c, -25f64.to_radians()); // current pixels -> anchor pixels
+        let hfwd = yaw_homography(f, c, 25f64.to_radians());
+        let anchor = texture(w, h, [0.0, 0.0], [1.0, 0.0, 0.0, 1.0], 1.0, 0.0);
+        let current = texture_through(w, h, &hinv);
+        let (ia, ic) = (GrayImage::new(&anchor, w, h, "anchor").unwrap(), GrayImage::new(&current, w, h, "current").unwrap());
+        let pts: Vec<[f64; 2]> = [[60.0, 60.0], [75.5, 120.25], [90.0, 180.0], [110.0, 90.0], [50.0, 150.0]].to_vec();
+        let truth: Vec<[f64; 2]> = pts.iter().map(|&p| apply(&hfwd, p)).collect();
+        let guess: Vec<[f64; 2]> = truth.iter().map(|t| [t[0] + 0.8, t[1] - 0.6]).collect();
+        let jacobian = |p: [f64; 2]| {
+            let z = hinv[6] * p[0] + hinv[7] * p[1] + hinv[8];
+            let q = apply(&hinv, p);
+            [(hinv[0] - q[0] * hinv[6]) / z, (hinv[1] - q[0] * hinv[7]) / z, (hinv[3] - q[1] * hinv[6]) / z, (hinv[4] - q[1] * hinv[7]) / z]
+        };
+        let linear: Vec<PatchWarp> = truth.iter().map(|&t| PatchWarp::Linear(jacobian(t))).collect();
+        let projective: Vec<PatchWarp> = truth.iter().map(|&t| PatchWarp::Projective { hinv, lin: jacobian(t) }).collect();
+        let params = RefineParams::default();
+        let err = |warps: &[PatchWarp]| -> Vec<f64> {
+            refine_rows(&[ia], &ic, &[0; 5], &pts, warps, &guess, &params)
+                .iter()
+                .zip(&truth)
+                .map(|(o, t)| {
+                    let o = o.expect("refined");
+                    ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt()
+                })
+                .collect()
+        };
+        let (e_lin, e_proj) = (err(&linear), err(&projective));
+        let worst = |e: &[f64]| e.iter().cloned().fold(0.0, f64::max);
+        assert!(worst(&e_proj) < 0.02, "projective warp errors {e_proj:?}");
+        assert!(worst(&e_lin) > 3.0 * worst(&e_proj), "affine {e_lin:?} vs projective {e_proj:?}");
+        // The identity homography adds nothing to the affine warp.
+        let identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let plain: Vec<PatchWarp> = truth.iter().map(|&t| PatchWarp::Projective { hinv: identity, lin: jacobian(t) }).collect();
+        for (a, b) in err(&plain).iter().zip(&e_lin) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
         }
     }
 

@@ -76,6 +76,47 @@ def test_chained_klt_drifts_and_the_affine_anchor_refinement_does_not(turning_se
     assert n_affine > 0.8 * n_chained
 
 
+def test_anchor_rotations_are_the_rotation_homographies_of_each_anchor():
+    from mambavo.frontends.klt import KLTMatcher
+    import cv2
+
+    from mambavo.vo_geometry import apply_homography, rotation_homography
+
+    K = np.array([300.0, 310.0, 160.0, 120.0])
+    m = KLTMatcher(Config.from_preset("default", frontend__anchor_refine=True,
+                                      frontend__anchor_warp="affine",
+                                      frontend__anchor_rotation=True).frontend)
+    rng = np.random.default_rng(3)
+    rotations = [cv2.Rodrigues(np.array([0.05, 0.6, -0.1]))[0], np.eye(3)]
+    anchor_uv, uv, anchor_of = [], [], []
+    for a, R in enumerate(rotations):
+        src = rng.uniform([40, 40], [280, 200], (60, 2))
+        dst = apply_homography(rotation_homography(R, K), src) + rng.normal(0, 0.2, (60, 2))
+        dst[:6] += 25.0                                   # wrong tracks: left out
+        anchor_uv.append(src), uv.append(dst), anchor_of.append(np.full(60, a))
+    anchor_uv.append(rng.uniform(50, 150, (5, 2)))       # too few tracks: the identity
+    uv.append(anchor_uv[-1] + 3.0), anchor_of.append(np.full(5, 2))
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    img = np.clip((base - base.mean()) * 3 + 128, 0, 255).astype(np.uint8)
+    m.track(img)
+    m.accept()
+    m.make_keyframe()
+    with pytest.raises(ValueError, match="set_intrinsics"):
+        m.track(img)
+    m.set_intrinsics(K)
+    H = m._anchor_rotations(np.concatenate(anchor_of), np.concatenate(anchor_uv),
+                            np.concatenate(uv), 3)
+    assert H.shape == (3, 3, 3)
+    for a, R in enumerate(rotations):
+        want = rotation_homography(R.T, K)                # current pixels -> anchor pixels
+        probe = np.array([[60.0, 50.0], [250.0, 190.0], [160.0, 120.0]])
+        err = np.abs(apply_homography(H[a], probe) - apply_homography(want, probe)).max()
+        assert err < 0.3, err            # 0.2 px noise on 54 tracks: measured 0.14
+    np.testing.assert_array_equal(H[2], np.eye(3))
+    with pytest.raises(ValueError, match="K must be"):
+        m.set_intrinsics([300.0, -1.0, 160.0, 120.0])
+
+
 def test_anchor_warp_config_is_validated():
     with pytest.raises(ValueError, match="anchor_warp"):
         Config.from_preset("default", frontend__anchor_warp="perspective")
@@ -120,6 +161,19 @@ def test_rust_anchor_refinement_recovers_a_shifted_patch_and_validates_its_input
         bad = guess.copy()
         bad[0, 0] = np.nan
         _core._klt_refine_affine([img], cur, idx, anchor_uv, bad)
+    # The identity homography changes nothing; bad homographies are errors.
+    uv_h, ok_h = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+                                          homographies=np.eye(3)[None])
+    assert ok_h.all() and np.abs(uv_h - uv).max() < 1e-6
+    with pytest.raises(ValueError, match="homographies"):
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+                                 homographies=np.tile(np.eye(3), (2, 1, 1)))
+    with pytest.raises(ValueError, match="homographies"):
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+                                 homographies=np.zeros((1, 3, 2)))
+    with pytest.raises(ValueError, match="homographies"):
+        _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+                                 homographies=np.full((1, 3, 3), np.nan))
 
 
 # --- structure-tensor information (frontend.structure_ratio) -------------------------------

@@ -118,3 +118,34 @@ def test_several_starts_escape_the_local_minimum_where_translation_stands_in_for
     assert err_one > 20.0
     assert err_every < 5.0
     assert every.final_cost < 0.9 * one.final_cost
+
+
+def test_the_batch_solve_picks_the_planar_candidate_nearest_its_motion():
+    # Odometry's planar decision (init.multi_view_decision_deg): of the two-view candidates,
+    # the one whose translation direction is within the limit of the batch solve's over
+    # the reference, the frames in between and this one; None where none is near it.
+    from mambavo.data import Camera
+    from mambavo.frontends.base import Observations
+    from mambavo.odometry import Odometry, _Frame
+
+    T_wc, uvs, ids = _turning_walk(frames=12)
+    obs = [Observations(i, u, np.ones(len(i))) for u, i in zip(uvs, ids)]
+    ref = dict(obs=obs[0])
+    pend = [_Frame(k, k / 30.0, obs=o) for k, o in enumerate(obs[1:-1], start=1)]
+    T_true = invert(T_wc[-1]) @ T_wc[0]                   # reference -> last frame
+
+    def turned(T, deg):
+        out = T.copy()
+        out[:3, 3] = _yaw(np.radians(deg)) @ T[:3, 3]
+        return out
+
+    X, valid = np.zeros((1, 3)), np.ones(1, bool)
+    right, wrong = (T_true, X, valid), (turned(T_true, 50.0), X, valid)
+    camera = Camera(tuple(K), W, H)
+    odo = Odometry(camera=camera)
+    assert odo._candidate_by_multi_view(ref, pend, obs[-1], [wrong, right]) == 1
+    assert odo._candidate_by_multi_view(ref, pend, obs[-1], [right, wrong]) == 0
+    far = [(turned(T_true, 40.0), X, valid), (turned(T_true, -60.0), X, valid)]
+    assert odo._candidate_by_multi_view(ref, pend, obs[-1], far) is None
+    off = Odometry(camera=camera, init__multi_view_decision_deg=0)
+    assert off._candidate_by_multi_view(ref, pend, obs[-1], [wrong, right]) is None

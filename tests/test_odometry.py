@@ -89,6 +89,8 @@ def test_presets_and_overrides():
     dict(frontend__structure_ratio=-1.0),
     dict(init__hint_flow_px=-1.0), dict(init__hint_flow_px=float("nan")),
     dict(init__multi_view_frames=-1), dict(init__multi_view_frames=2.5),
+    dict(init__multi_view_decision_deg=-1.0), dict(init__multi_view_decision_deg=float("nan")),
+    dict(frontend__anchor_rotation=1),
 ])
 def test_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
@@ -366,8 +368,16 @@ def test_planar_decision_waits_for_the_same_winner_three_frames_in_a_row():
     # direction 52 deg off, ATE 8.6 %); waiting until the same candidate has won 3 frames
     # in a row takes the right one 3 frames later (0.09 deg, 1.2 deg, ATE 0.94 %).
     seq, frames = _fr360(3)
-    _, _, res_first = _run(seq, frames, preset="anchored", init__planar_decision_frames=1)
+    _, _, res_first = _run(seq, frames, preset="anchored", init__planar_decision_frames=1,
+                           init__multi_view_decision_deg=0)
     assert _bootstrap_rotation_error_deg(seq, res_first.stats["bootstraps"][0]) > 2.0
+    # The batch solve over the frames since the reference (init.multi_view_decision_deg)
+    # corrects the glitch's winner even when it is taken at once (measured: 0.11 deg,
+    # ATE 1.31 %).
+    _, _, res_mv = _run(seq, frames, preset="anchored", init__planar_decision_frames=1)
+    assert res_mv.stats["multi_view_decisions"] == 1
+    assert _bootstrap_rotation_error_deg(seq, res_mv.stats["bootstraps"][0]) < 0.5
+    assert _relative_ate(seq, res_mv) < 0.3 * _relative_ate(seq, res_first)
     odo, results, res = _run(seq, frames, preset="anchored")
     _assert_finite_results(results)
     assert res.stats["planar_disambiguations"] >= 1

@@ -90,6 +90,15 @@ class FrontendConfig:
     anchor_warp: str = "none"
     anchor_neighbours: int = 8
     anchor_tolerance_px: float = 1.5
+    #: KLT with ``anchor_warp='affine'``: warp each anchor patch by the camera's rotation
+    #: between its anchor image and the current frame (the homography ``K R^T K^-1`` of a
+    #: rotation-only fit of that anchor's tracks) and a local affine correction of what the
+    #: rotation leaves, instead of the local affine motion alone. Under rotation the image
+    #: motion is projective; an affine warp leaves its second-order part as a bias of the
+    #: registration that grows with the turn since the anchor. Off: it lowers that bias and
+    #: helps the real sequences, but the rotation-heavy synthetic rows do not follow
+    #: (docs/odometry.md, known limitations, item 13).
+    anchor_rotation: bool = False
     #: Lowe's ratio test of descriptor matching (ORB, SIFT).
     ratio: float = 0.8
     #: Border (pixels) inside which features are not kept.
@@ -120,6 +129,8 @@ class FrontendConfig:
                "'none' or 'affine'", self.anchor_warp)
         _check(self.anchor_neighbours >= 3, "frontend.anchor_neighbours", "an integer >= 3",
                self.anchor_neighbours)
+        _check(isinstance(self.anchor_rotation, bool), "frontend.anchor_rotation",
+               "True or False", self.anchor_rotation)
         _non_negative(self, "pyramid_levels", "border", "structure_ratio")
         _check(self.win_size % 2 == 1 and self.win_size >= 5, "frontend.win_size",
                "an odd integer >= 5", self.win_size)
@@ -192,6 +203,15 @@ class InitConfig:
     #: pair's ambiguity too (at 10, with one start only: 50-70 deg off on two of ten
     #: seeds; docs/odometry.md, known limitations, item 12).
     multi_view_frames: int = 20
+    #: The planar two-fold ambiguity is decided first by the batch solve over the frames
+    #: since the reference (as ``multi_view_frames``, from the third frame on): the
+    #: candidate whose translation direction is within this many degrees of the solve's
+    #: wins; where none is, the third-view test above decides (0: that test only). The
+    #: third-view test scores two frames; the solve fits all of them (synthetic
+    #: fr1/360-rate seeds 0-9: its direction 0.1-3 deg off the truth at every ambiguous
+    #: pair but one, 8 deg, where the candidates were 15-24 deg off; the third-view test
+    #: took a candidate 54 deg off on one seed).
+    multi_view_decision_deg: float = 15.0
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks")
@@ -203,7 +223,7 @@ class InitConfig:
         _positive(self, "planar_decision_frames")
         _non_negative(self, "hint_flow_px")
         _integers(self, "multi_view_frames")
-        _non_negative(self, "multi_view_frames")
+        _non_negative(self, "multi_view_frames", "multi_view_decision_deg")
 
 
 @dataclass

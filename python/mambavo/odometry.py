@@ -240,6 +240,8 @@ class Odometry:
             self.K = np.array(pin.intrinsics, dtype=np.float64)
         else:
             self.K = np.array(camera.intrinsics, dtype=np.float64)
+        if hasattr(self.matcher, "set_intrinsics"):
+            self.matcher.set_intrinsics(self.K)
         kc = self.config.keyframe
         self.graph = PointFrameGraph(self.K, window=kc.window, parallax_px=kc.parallax_px,
                                      max_skipped=kc.max_skipped,
@@ -934,6 +936,13 @@ class Odometry:
             decide = streak >= ic.planar_decision_frames
         if not np.isfinite(best) or not (second > 2.0 * best + 1e-3 or decide):
             return tv
+        # The third-view test scores two frames; the batch solve over all of them corrects
+        # its choice where it disagrees.
+        won = self._candidate_by_multi_view(ref, pend, obs, cands)
+        if won is not None and won != order[0]:
+            self._stats["multi_view_decisions"] = self._stats.get("multi_view_decisions",
+                                                                  0) + 1
+            order = [won]
         T, X, valid = cands[order[0]]
         par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
         out = self._motion_outcome(T, X, valid, par)
@@ -942,6 +951,38 @@ class Odometry:
         self._stats["planar_disambiguations"] = self._stats.get("planar_disambiguations",
                                                                 0) + 1
         return out
+
+    def _candidate_by_multi_view(self, ref, pend: Sequence[_Frame], obs: Observations,
+                                 cands) -> Optional[int]:
+        """The two-view candidate whose translation direction is within
+        ``init.multi_view_decision_deg`` of the batch solve's over the reference, ``pend``
+        and this frame (the nearest), or ``None`` (no solve, or none near it)."""
+        limit = self.config.init.multi_view_decision_deg
+        if limit <= 0:
+            return None
+        mv = self._solve_multi_view(ref["obs"], pend, obs, min_active=0.5)
+        if mv is None:
+            return None
+        t = mv.T_cw[-1][:3, 3]
+        dirs = np.array([T[:3, 3] / max(float(np.linalg.norm(T[:3, 3])), 1e-12)
+                         for T, _, _ in cands])
+        angles = np.degrees(np.arccos(np.clip(dirs @ t, -1.0, 1.0)))
+        best = int(np.argmin(angles))
+        return best if angles[best] <= limit else None
+
+    def _solve_multi_view(self, ref_obs: Observations, pend: Sequence[_Frame],
+                          obs: Observations, min_active: float = 0.9):
+        """:func:`mambavo.multiview.multi_view_motion` over the reference, ``pend`` and
+        this frame; ``None`` when it gives no converged motion."""
+        frames = [ref_obs] + [p.obs for p in pend] + [obs]
+        mv = multi_view_motion([f.uv for f in frames], [f.ids for f in frames], self.K,
+                               min_common=self.config.tracking.min_inliers,
+                               min_points=self.config.init.min_triangulated,
+                               huber_px=self.config.ba.huber_px, min_active=min_active)
+        self._stats["multi_view_solves"] = self._stats.get("multi_view_solves", 0) + 1
+        if mv is None or mv.status not in ("converged", "max_iterations"):
+            return None
+        return mv
 
     def _frames_since_reference(self, ref) -> List[_Frame]:
         """The pending frames after the bootstrap reference that still hold tracks."""
@@ -971,14 +1012,8 @@ class Odometry:
         unchanged otherwise."""
         ic = self.config.init
         ref_obs: Observations = ref["obs"]
-        pend = self._frames_since_reference(ref)
-        frames = [ref_obs] + [p.obs for p in pend] + [obs]
-        mv = multi_view_motion([f.uv for f in frames], [f.ids for f in frames], self.K,
-                               min_common=self.config.tracking.min_inliers,
-                               min_points=ic.min_triangulated,
-                               huber_px=self.config.ba.huber_px)
-        self._stats["multi_view_solves"] = self._stats.get("multi_view_solves", 0) + 1
-        if mv is None or mv.status not in ("converged", "max_iterations"):
+        mv = self._solve_multi_view(ref_obs, self._frames_since_reference(ref), obs)
+        if mv is None:
             return tv
         T = mv.T_cw[-1]
         ci = np.nonzero(common)[0]

@@ -17,13 +17,15 @@ fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<[f64; 2]>> {
 
 /// _klt_refine_affine(anchors: list of (H, W) uint8, current (H, W) uint8, anchor_of (N,)
 /// int64, anchor_uv (N, 2), guess (N, 2), neighbours=8, win=21, margin=6, max_iter=30,
-/// eps=0.01, min_eig=0.01) -> (uv (N, 2) float64, ok (N,) bool).
+/// eps=0.01, min_eig=0.01, homographies=None) -> (uv (N, 2) float64, ok (N,) bool).
 ///
 /// Refines each track against its anchor image's patch warped by the local affine motion
 /// of its `neighbours` nearest tracks of the same anchor (see `mambavo.frontends.klt`);
-/// rows that fail keep their guess and have ok False. The GIL is released.
+/// with `homographies` ((A, 3, 3), one per anchor image: current pixels to anchor pixels)
+/// by that homography and the local affine correction of what it leaves. Rows that fail
+/// keep their guess and have ok False. The GIL is released.
 #[pyfunction]
-#[pyo3(signature = (anchors, current, anchor_of, anchor_uv, guess, neighbours=8, win=21, margin=6, max_iter=30, eps=0.01, min_eig=0.01))]
+#[pyo3(signature = (anchors, current, anchor_of, anchor_uv, guess, neighbours=8, win=21, margin=6, max_iter=30, eps=0.01, min_eig=0.01, homographies=None))]
 #[allow(clippy::too_many_arguments)]
 fn _klt_refine_affine<'py>(
     py: Python<'py>,
@@ -38,6 +40,7 @@ fn _klt_refine_affine<'py>(
     max_iter: usize,
     eps: f32,
     min_eig: f32,
+    homographies: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Refined<'py>> {
     let (cur, h, w) = u8_image(current, "current")?;
     let mut images = Vec::with_capacity(anchors.len());
@@ -54,6 +57,20 @@ fn _klt_refine_affine<'py>(
     let g = points(guess, "guess")?;
     let idx = index_array(anchor_of, "anchor_of", Some(uv0.len()), images.len())?;
     let params = RefineParams { win, margin, max_iter, eps, min_eig };
+    let hs: Option<Vec<[f64; 9]>> = match homographies {
+        None => None,
+        Some(obj) => {
+            let rows = float_rows(obj, "homographies", &[3, 3], false)?;
+            if rows.n != images.len() {
+                return Err(PyValueError::new_err(format!(
+                    "homographies must hold one (3, 3) matrix per anchor image ({}), got {}",
+                    images.len(),
+                    rows.n
+                )));
+            }
+            Some(rows.data.chunks_exact(9).map(|c| std::array::from_fn(|k| c[k])).collect())
+        }
+    };
     let out = py
         .detach(|| {
             let current = GrayImage::new(&cur, w, h, "current")?;
@@ -62,7 +79,7 @@ fn _klt_refine_affine<'py>(
                 .enumerate()
                 .map(|(k, d)| GrayImage::new(d, w, h, &format!("anchors[{k}]")))
                 .collect::<crate::error::Result<Vec<_>>>()?;
-            refine_tracks(&views, &current, &idx, &uv0, &g, neighbours, &params)
+            refine_tracks(&views, &current, &idx, &uv0, &g, neighbours, hs.as_deref(), &params)
         })
         .map_err(to_py_err)?;
     let ok: Vec<bool> = out.iter().map(|o| o.is_some()).collect();

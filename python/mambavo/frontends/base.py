@@ -141,7 +141,9 @@ def empty_observations() -> Observations:
 
 @runtime_checkable
 class Matcher(Protocol):
-    """What the odometry needs from a front end (see the module docstring)."""
+    """What the odometry needs from a front end (see the module docstring). A front end
+    may also define ``set_intrinsics(K)`` (pinhole ``[fx fy cx cy]``); the odometry calls
+    it once it knows the camera (the KLT front end's ``anchor_rotation`` needs it)."""
 
     #: Registry name: ``klt``, ``orb``, ``sift``, ``learned``.
     name: str

@@ -41,7 +41,15 @@ class KLTMatcher:
         self._next_anchor = 0
         self._orb = None
         self._bf = None
+        self._K: Optional[np.ndarray] = None
         self.reset()
+
+    def set_intrinsics(self, K) -> None:
+        """The pinhole ``[fx fy cx cy]`` of the images (``anchor_rotation`` needs it)."""
+        K = np.asarray(K, np.float64).reshape(-1)
+        if K.shape != (4,) or not np.all(np.isfinite(K)) or K[0] <= 0 or K[1] <= 0:
+            raise ValueError(f"K must be a finite [fx fy cx cy] with fx, fy > 0, got {K}")
+        self._K = K
 
     # --- protocol -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -248,6 +256,32 @@ class KLTMatcher:
             ok[sel[~good]] = False
         return out, ok
 
+    def _anchor_rotations(self, anchor_of: np.ndarray, anchor_uv: np.ndarray,
+                          uv: np.ndarray, count: int) -> np.ndarray:
+        """Per anchor image, the homography ``K R^T K^-1`` from this frame's pixels to the
+        anchor's, ``R`` the rotation-only fit of its tracks (two passes: the second without
+        the tracks the first leaves more than 3 px, or 3x the median, off); the identity
+        where an anchor has fewer than 8 tracks or the fit is not finite."""
+        from ..vo_geometry import apply_homography, rotation_homography, rotation_only_fit
+
+        out = np.tile(np.eye(3), (count, 1, 1))
+        a_uv, c_uv = anchor_uv.astype(np.float64), uv.astype(np.float64)
+        for a in range(count):
+            sel = np.nonzero(anchor_of == a)[0]
+            if len(sel) < 8:
+                continue
+            src, dst = a_uv[sel], c_uv[sel]
+            R = rotation_only_fit(src, dst, self._K)
+            e = np.linalg.norm(apply_homography(rotation_homography(R, self._K), src) - dst,
+                               axis=1)
+            good = e <= max(3.0, 3.0 * float(np.median(e)))
+            if good.sum() >= 8:
+                R = rotation_only_fit(src[good], dst[good], self._K)
+            H = rotation_homography(R.T, self._K)
+            if np.all(np.isfinite(H)):
+                out[a] = H
+        return out
+
     def _refine_affine(self, gray: np.ndarray, uv: np.ndarray, ok: np.ndarray):
         """Lucas-Kanade of each track against its anchor patch warped by the local affine
         motion of its ``anchor_neighbours`` nearest tracks of the same anchor image, on
@@ -263,11 +297,18 @@ class KLTMatcher:
             return out, ok
         # Every live track's anchor image is kept (accept() drops only unused ones).
         keys, anchor_of = np.unique(self._anchor[idx], return_inverse=True)
+        homographies = None
+        if self.cfg.anchor_rotation:
+            if self._K is None:
+                raise ValueError("frontend.anchor_rotation needs the camera intrinsics: call "
+                                 "set_intrinsics([fx, fy, cx, cy]) first (Odometry does)")
+            homographies = self._anchor_rotations(anchor_of, self._anchor_uv[idx], uv[idx],
+                                                  len(keys))
         res, good = _core._klt_refine_affine(
             [self._anchors[int(k)] for k in keys], np.ascontiguousarray(gray),
             anchor_of.astype(np.int64), self._anchor_uv[idx].astype(np.float64),
             uv[idx].astype(np.float64), neighbours=self.cfg.anchor_neighbours,
-            win=self.cfg.win_size)
+            win=self.cfg.win_size, homographies=homographies)
         d = np.linalg.norm(res - uv[idx], axis=1)
         good &= d < self.cfg.anchor_tolerance_px
         out[idx[good]] = res[good].astype(np.float32)
