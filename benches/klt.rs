@@ -72,6 +72,13 @@ fn bench(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::new(format!("refine_tracks_{groups}_anchors"), n), &n, |b, _| {
             b.iter(|| black_box(refine_tracks(&anchors, &current, &anchor_of, &src, &guess, 8, None, &params).unwrap()))
         });
+        // With a homography per anchor (frontend.anchor_rotation): a slight turn, so that the
+        // projective part is not zero (the patches' sampling is what it costs).
+        let turn = [1.0, 0.0, 2.0, 0.0, 1.0, 0.0, 1.0e-5, 0.0, 1.0];
+        let homographies = vec![turn; groups];
+        g.bench_with_input(BenchmarkId::new(format!("refine_tracks_{groups}_anchors_projective"), n), &n, |b, _| {
+            b.iter(|| black_box(refine_tracks(&anchors, &current, &anchor_of, &src, &guess, 8, Some(&homographies), &params).unwrap()))
+        });
     }
     g.finish();
 }
