@@ -337,20 +337,15 @@ fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&st
     Ok(())
 }
 
-/// The per-track refinement of validated rows, parallel over tracks.
+/// The per-track refinement of validated rows (the homographies of `warps` finite),
+/// parallel over tracks.
 fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], warps: &[PatchWarp], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<[f64; 2]>> {
     (0..anchor_uv.len())
         .into_par_iter()
         .map_init(Scratch::default, |scratch, i| {
-            let coefficients: &[f64] = match &warps[i] {
-                PatchWarp::Linear(m) => m,
-                PatchWarp::Projective { lin, .. } => lin,
-            };
-            let hinv_finite = match &warps[i] {
-                PatchWarp::Projective { hinv, .. } => hinv.iter().all(|v| v.is_finite()),
-                PatchWarp::Linear(_) => true,
-            };
-            let finite = hinv_finite && anchor_uv[i].iter().chain(coefficients).chain(&guess[i]).all(|v| v.is_finite());
+            // The homographies are checked once per anchor image, by the caller.
+            let (PatchWarp::Linear(m) | PatchWarp::Projective { lin: m, .. }) = &warps[i];
+            let finite = anchor_uv[i].iter().chain(m).chain(&guess[i]).all(|v| v.is_finite());
             if finite {
                 refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], &warps[i], guess[i], params, scratch)
             } else {

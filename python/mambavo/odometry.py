@@ -33,8 +33,8 @@ from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
 from .multiview import multi_view_motion
 from .vo_geometry import (TwoViewOutcome, apply_homography, from_pose7, interpolate_pose,
-                          invert, orthonormalise, rotation_flows, rotation_homography,
-                          rotation_only_fit, sampson_distance,
+                          invert, orthonormalise, robust_rotation_only_fit, rotation_flows,
+                          rotation_homography, rotation_only_fit, sampson_distance,
                           solve_pnp, solve_two_view, solver_backend, to_pose7,
                           triangulate_linear)
 from .vo_geometry import project as project_points
@@ -475,7 +475,7 @@ class Odometry:
             self._matcher_T = self._correct_T_cw(corr, self._matcher_T)[0]
         if self._anchor is not None:
             self._anchor = self._correct_T_cw(corr, self._anchor)[0]
-        self._stats["loop_corrections"] = self._stats.get("loop_corrections", 0) + 1
+        self._count("loop_corrections")
         self._stats["loops"] = len(corr.loops)
 
     @staticmethod
@@ -633,6 +633,10 @@ class Odometry:
         s = 1.0 + gap / max(ib - ia, 1)
         return invert(interpolate_pose(invert(Ta), invert(Tb), s))
 
+    def _count(self, name: str) -> None:
+        """One more of the event ``name`` in ``finish().stats``."""
+        self._stats[name] = self._stats.get(name, 0) + 1
+
     def _result(self, rec: _Frame, T_cw: np.ndarray, is_kf: bool, status: str, inliers: int,
                 placed: bool, message: str = "") -> TrackResult:
         pose = to_pose7(invert(T_cw))
@@ -789,13 +793,11 @@ class Odometry:
         need = self.config.tracking.min_inliers
         if m.sum() < need:
             return
-        uv1, uv2 = last.uv[k[m]], obs.uv[m]
-        H = rotation_homography(rotation_only_fit(uv1, uv2, self.K), self.K)
-        e = np.linalg.norm(apply_homography(H, uv1) - uv2, axis=1)
-        good = e <= max(3.0, 3.0 * float(np.median(e)))
+        uv1 = last.uv[k[m]]
+        R, good = robust_rotation_only_fit(uv1, obs.uv[m], self.K, need)
         if good.sum() < need:
             return
-        H = rotation_homography(rotation_only_fit(uv1[good], uv2[good], self.K), self.K)
+        H = rotation_homography(R, self.K)
         flow = np.linalg.norm(apply_homography(H, uv1) - uv1, axis=1)
         if np.all(np.isfinite(H)) and float(np.median(flow)) > self.config.init.hint_flow_px:
             self._init_H = H
@@ -836,7 +838,7 @@ class Odometry:
                 # rotation-translation ambiguity), not measuring parallax. Wait, but not
                 # for ever: a camera that keeps turning on the spot gives no better pair.
                 ref["rotation_refusals"] = refused + 1
-                self._stats["rotation_refusals"] = self._stats.get("rotation_refusals", 0) + 1
+                self._count("rotation_refusals")
                 tv = replace(tv, ok=False)
         if ic.consistency_deg > 0:
             tv = self._check_consistency(ref, tv)
@@ -879,7 +881,7 @@ class Odometry:
         if agree or refused >= ic.consistency_refusals:
             return tv
         ref["consistency_refusals"] = refused + 1
-        self._stats["consistency_refusals"] = self._stats.get("consistency_refusals", 0) + 1
+        self._count("consistency_refusals")
         return replace(tv, ok=False)
 
     def _disambiguate(self, ref, obs: Observations, j: np.ndarray, common: np.ndarray,
@@ -940,16 +942,14 @@ class Odometry:
         # its choice where it disagrees.
         won = self._candidate_by_multi_view(ref, pend, obs, cands)
         if won is not None and won != order[0]:
-            self._stats["multi_view_decisions"] = self._stats.get("multi_view_decisions",
-                                                                  0) + 1
+            self._count("multi_view_decisions")
             order = [won]
         T, X, valid = cands[order[0]]
         par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
         out = self._motion_outcome(T, X, valid, par)
         if out is None:
             return tv
-        self._stats["planar_disambiguations"] = self._stats.get("planar_disambiguations",
-                                                                0) + 1
+        self._count("planar_disambiguations")
         return out
 
     def _candidate_by_multi_view(self, ref, pend: Sequence[_Frame], obs: Observations,
@@ -979,7 +979,7 @@ class Odometry:
                                min_common=self.config.tracking.min_inliers,
                                min_points=self.config.init.min_triangulated,
                                huber_px=self.config.ba.huber_px, min_active=min_active)
-        self._stats["multi_view_solves"] = self._stats.get("multi_view_solves", 0) + 1
+        self._count("multi_view_solves")
         if mv is None or mv.status not in ("converged", "max_iterations"):
             return None
         return mv
@@ -1025,7 +1025,7 @@ class Odometry:
         out = self._motion_outcome(T, X, valid, par)
         if out is None or out.parallax_deg < ic.min_parallax_deg:
             return tv
-        self._stats["multi_view_bootstraps"] = self._stats.get("multi_view_bootstraps", 0) + 1
+        self._count("multi_view_bootstraps")
         return out
 
     def _bootstrap(self, rec, gray, colour, dmap, obs, j, common, tv) -> TrackResult:
@@ -1228,7 +1228,7 @@ class Odometry:
                     p.kind = "unplaced"
                     p.reason = "not placed: too few map points in view after the bootstrap"
                     continue
-                self._stats["turned_placements"] = self._stats.get("turned_placements", 0) + 1
+                self._count("turned_placements")
             nearest = (p.index, T, ids, uv)
             p.kind, p.ref = "relative", ref_frame
             p.T_rel = T @ invert(g.keyframes[ref_frame].T_cw)
@@ -1362,8 +1362,7 @@ class Odometry:
             if out is not None:
                 T, keep, n_inl = out
                 forced = True
-                self._stats["two_view_recoveries"] = self._stats.get("two_view_recoveries",
-                                                                     0) + 1
+                self._count("two_view_recoveries")
         if T is None:
             if keep_tracks:
                 self.matcher.accept()

@@ -21,7 +21,7 @@ __all__ = [
     "to_pose7", "from_pose7", "invert", "project", "bearings", "triangulate_linear",
     "solve_pnp", "solve_two_view", "PnPOutcome", "TwoViewOutcome", "solver_backend",
     "interpolate_pose", "sampson_distance", "rotation_flows", "rotation_only_fit",
-    "rotation_homography", "apply_homography",
+    "robust_rotation_only_fit", "rotation_homography", "apply_homography",
 ]
 
 
@@ -163,6 +163,20 @@ def rotation_only_fit(uv1: np.ndarray, uv2: np.ndarray, K) -> np.ndarray:
     n2 = b2 / np.linalg.norm(b2, axis=1, keepdims=True)
     U, _, Vt = np.linalg.svd(n2.T @ n1)
     return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def robust_rotation_only_fit(uv1: np.ndarray, uv2: np.ndarray, K, min_pairs: int):
+    """:func:`rotation_only_fit` in two passes, the second without the pairs the first
+    leaves more than 3 px (or 3x the median) off. Returns ``(R, good)``: ``good`` marks the
+    pairs the second pass kept; with fewer than ``min_pairs`` of them ``R`` is the first
+    pass's."""
+    K = np.asarray(K, np.float64)
+    R = rotation_only_fit(uv1, uv2, K)
+    e = np.linalg.norm(apply_homography(rotation_homography(R, K), uv1) - uv2, axis=1)
+    good = e <= max(3.0, 3.0 * float(np.median(e)))
+    if good.sum() >= min_pairs:
+        R = rotation_only_fit(uv1[good], uv2[good], K)
+    return R, good
 
 
 def rotation_homography(R: np.ndarray, K) -> np.ndarray:

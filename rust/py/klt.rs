@@ -60,14 +60,8 @@ fn _klt_refine_affine<'py>(
     let hs: Option<Vec<[f64; 9]>> = match homographies {
         None => None,
         Some(obj) => {
+            // Shape and finiteness here; one per anchor image is the core's check.
             let rows = float_rows(obj, "homographies", &[3, 3], false)?;
-            if rows.n != images.len() {
-                return Err(PyValueError::new_err(format!(
-                    "homographies must hold one (3, 3) matrix per anchor image ({}), got {}",
-                    images.len(),
-                    rows.n
-                )));
-            }
             Some(rows.data.chunks_exact(9).map(|c| std::array::from_fn(|k| c[k])).collect())
         }
     };

@@ -262,7 +262,7 @@ class KLTMatcher:
         anchor's, ``R`` the rotation-only fit of its tracks (two passes: the second without
         the tracks the first leaves more than 3 px, or 3x the median, off); the identity
         where an anchor has fewer than 8 tracks or the fit is not finite."""
-        from ..vo_geometry import apply_homography, rotation_homography, rotation_only_fit
+        from ..vo_geometry import robust_rotation_only_fit, rotation_homography
 
         out = np.tile(np.eye(3), (count, 1, 1))
         a_uv, c_uv = anchor_uv.astype(np.float64), uv.astype(np.float64)
@@ -270,13 +270,7 @@ class KLTMatcher:
             sel = np.nonzero(anchor_of == a)[0]
             if len(sel) < 8:
                 continue
-            src, dst = a_uv[sel], c_uv[sel]
-            R = rotation_only_fit(src, dst, self._K)
-            e = np.linalg.norm(apply_homography(rotation_homography(R, self._K), src) - dst,
-                               axis=1)
-            good = e <= max(3.0, 3.0 * float(np.median(e)))
-            if good.sum() >= 8:
-                R = rotation_only_fit(src[good], dst[good], self._K)
+            R, _ = robust_rotation_only_fit(a_uv[sel], c_uv[sel], self._K, 8)
             H = rotation_homography(R.T, self._K)
             if np.all(np.isfinite(H)):
                 out[a] = H
