@@ -119,6 +119,25 @@ struct Scratch {
     tmpl: Vec<f32>,
     gx: Vec<f32>,
     gy: Vec<f32>,
+    tn: Vec<f32>,
+}
+
+/// A refined track: its pixel in the current image and how much its window there still
+/// looks like the warped anchor patch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Refined {
+    pub uv: [f64; 2],
+    /// Zero-mean normalised cross-correlation of the two windows (in [-1, 1]) at the last
+    /// evaluated position, within the final step (below `eps`) of `uv`. A patch whose
+    /// appearance changed since its anchor (e.g. a corner formed by an occluding edge
+    /// over a background that slides behind it) correlates poorly even where the
+    /// registration converged.
+    pub zncc: f32,
+    /// Root mean square (grey levels of the current image) of what the best gain and
+    /// offset of the anchor patch leaves of the current window: `std(J) sqrt(1 - zncc²)`.
+    /// Image noise alone gives about its own standard deviation whatever the contrast,
+    /// where a low contrast alone already lowers `zncc`.
+    pub residual: f32,
 }
 
 /// Mean and standard deviation (floored at 1e-3) of `v`.
@@ -153,7 +172,7 @@ pub enum PatchWarp {
 /// itself, the current one at every iteration (the statistics then always cover the same
 /// part of the scene as the template's); the update uses running sums, so the
 /// normalisation costs one pass.
-fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &PatchWarp, guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<[f64; 2]> {
+fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &PatchWarp, guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<Refined> {
     let hw = (p.win / 2) as isize;
     let e = hw + 1; // one more pixel around the window for the gradients
     let side = (2 * e + 1) as usize;
@@ -241,6 +260,7 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
     let gain_t = NORM_STD / sdt;
     let (mut g11, mut g12, mut g22) = (0.0f32, 0.0f32, 0.0f32);
     let (mut sgx, mut sgy, mut stgx, mut stgy) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    sc.tn.clear();
     for k in 0..sc.tmpl.len() {
         let (gx, gy) = (sc.gx[k] * gain_t, sc.gy[k] * gain_t);
         let tn = (sc.tmpl[k] - mt) * gain_t + NORM_MEAN;
@@ -253,6 +273,7 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
         sgy += gy;
         stgx += tn * gx;
         stgy += tn * gy;
+        sc.tn.push(tn - NORM_MEAN);
     }
     let wn = sc.tmpl.len() as f32;
     let det = g11 * g22 - g12 * g12;
@@ -265,6 +286,7 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
     let (w, h) = (current.width as isize, current.height as isize);
     let (mut px, mut py) = (guess[0], guess[1]);
     let mut prev = [0.0f64; 2];
+    let (mut zncc, mut residual) = (0.0f32, 0.0f32);
     let margin = p.margin as f64;
     for it in 0..p.max_iter {
         let (x0, y0) = (px.floor(), py.floor());
@@ -273,7 +295,7 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
         let (bx, by) = (x0 as isize - hw, y0 as isize - hw);
         let inside = bx >= 0 && by >= 0 && bx + 2 * hw + 1 < w && by + 2 * hw + 1 < h;
         let (mut sj, mut sjj) = (0.0f64, 0.0f64);
-        let (mut sjgx, mut sjgy) = (0.0f32, 0.0f32);
+        let (mut sjgx, mut sjgy, mut sjt) = (0.0f32, 0.0f32, 0.0f32);
         let mut k = 0;
         for r in 0..p.win as isize {
             for c in 0..p.win as isize {
@@ -289,12 +311,16 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
                 sjj += (j as f64) * (j as f64);
                 sjgx += j * sc.gx[k];
                 sjgy += j * sc.gy[k];
+                sjt += j * sc.tn[k];
                 k += 1;
             }
         }
         let mj = sj / wn as f64;
         let sdj = ((sjj / wn as f64 - mj * mj).max(0.0).sqrt() as f32).max(1e-3);
         let (gj, mj) = (NORM_STD / sdj, mj as f32);
+        // The zero-mean template sums to zero, so Σ J (T - mean T) is the covariance.
+        zncc = (sjt / (wn * sdj * NORM_STD)).clamp(-1.0, 1.0);
+        residual = sdj * (1.0 - zncc * zncc).max(0.0).sqrt();
         // Σ (normalised J − normalised T) ∇T, from the running sums.
         let b1 = gj * (sjgx - mj * sgx) + NORM_MEAN * sgx - stgx;
         let b2 = gj * (sjgy - mj * sgy) + NORM_MEAN * sgy - stgy;
@@ -318,7 +344,7 @@ fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &Patch
         }
         prev = d;
     }
-    Some([px, py])
+    Some(Refined { uv: [px, py], zncc, residual })
 }
 
 fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&str, usize)], params: &RefineParams) -> Result<()> {
@@ -339,7 +365,7 @@ fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&st
 
 /// The per-track refinement of validated rows (the homographies of `warps` finite),
 /// parallel over tracks.
-fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], warps: &[PatchWarp], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<[f64; 2]>> {
+fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], warps: &[PatchWarp], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<Refined>> {
     (0..anchor_uv.len())
         .into_par_iter()
         .map_init(Scratch::default, |scratch, i| {
@@ -360,7 +386,7 @@ fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], 
 /// from offsets in `current` to offsets in its anchor, and chained estimate `guess[i]` in
 /// `current`. Entry i is None where the track fails: a non-finite input, a flat patch, or
 /// an estimate that leaves the search range.
-pub fn refine_affine(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+pub fn refine_affine(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], ainv: &[[f64; 4]], guess: &[[f64; 2]], params: &RefineParams) -> Result<Vec<Option<Refined>>> {
     check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("ainv", ainv.len()), ("guess", guess.len())], params)?;
     let warps: Vec<PatchWarp> = ainv.iter().map(|&m| PatchWarp::Linear(m)).collect();
     Ok(refine_rows(anchors, current, anchor_of, anchor_uv, &warps, guess, params))
@@ -538,7 +564,7 @@ pub fn local_affines(src: &[[f64; 2]], dst: &[[f64; 2]], k: usize) -> Vec<[f64; 
 /// the rotation between them) each patch's warp also has its anchor's homography beyond
 /// first order ([`PatchWarp::Projective`]).
 #[allow(clippy::too_many_arguments)]
-pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, homographies: Option<&[[f64; 9]]>, params: &RefineParams) -> Result<Vec<Option<[f64; 2]>>> {
+pub fn refine_tracks(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], guess: &[[f64; 2]], neighbours: usize, homographies: Option<&[[f64; 9]]>, params: &RefineParams) -> Result<Vec<Option<Refined>>> {
     check_tracks(anchors.len(), anchor_of, anchor_uv.len(), &[("guess", guess.len())], params)?;
     if neighbours < 3 {
         return Err(Error::invalid("neighbours", format!("an integer >= 3, got {neighbours}")));
@@ -623,7 +649,7 @@ mod tests {
         let guess: Vec<[f64; 2]> = truth.iter().map(|t| [t[0] + 1.7, t[1] - 1.2]).collect();
         let out = refine_affine(&[ia], &ib, &[0; 4], &pts, &[ainv; 4], &guess, &RefineParams::default()).unwrap();
         for (o, t) in out.iter().zip(&truth) {
-            let o = o.expect("refined");
+            let o = o.expect("refined").uv;
             let e = ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt();
             assert!(e < 0.03, "error {e} px at {t:?}");
         }
@@ -689,7 +715,7 @@ mod tests {
                 .iter()
                 .zip(&truth)
                 .map(|(o, t)| {
-                    let o = o.expect("refined");
+                    let o = o.expect("refined").uv;
                     ((o[0] - t[0]).powi(2) + (o[1] - t[1]).powi(2)).sqrt()
                 })
                 .collect()
@@ -706,6 +732,30 @@ mod tests {
         }
     }
 
+    /// Two layers side by side, the right one (the background behind an occluding edge)
+    /// sliding against the left between the images: a window across the edge still
+    /// converges, but what the best gain and offset leave of it is far above the noise a
+    /// window inside one layer shows.
+    #[test]
+    fn a_window_across_an_occluding_edge_leaves_a_large_residual() {
+        let (w, h) = (96, 64);
+        let id = [1.0, 0.0, 0.0, 1.0];
+        let layers = |fg: [f64; 2], bg: [f64; 2]| -> Vec<u8> {
+            let (a, b) = (texture(w, h, fg, id, 0.8, 10.0), texture(w, h, bg, [0.9, 0.0, 0.0, 0.9], 0.8, 20.0));
+            (0..w * h).map(|i| if i % w < w / 2 { a[i] } else { b[i] }).collect()
+        };
+        let (anchor, current) = (layers([0.0, 0.0], [0.0, 0.0]), layers([1.0, 0.5], [-2.0, 0.5]));
+        let (ia, ic) = (GrayImage::new(&anchor, w, h, "anchor").unwrap(), GrayImage::new(&current, w, h, "current").unwrap());
+        // Inside the left layer, and on the edge (x = 48).
+        let pts = [[24.0, 32.0], [48.0, 32.0]];
+        let guess = [[25.0, 32.5], [48.5, 32.5]];
+        let out = refine_affine(&[ia], &ic, &[0, 0], &pts, &[id, id], &guess, &RefineParams::default()).unwrap();
+        let (inside, edge) = (out[0].expect("inside converges"), out[1].expect("edge converges"));
+        assert!((inside.uv[0] - 25.0).abs() < 0.02 && (inside.uv[1] - 32.5).abs() < 0.02, "{inside:?}");
+        assert!(inside.residual < 1.0 && inside.zncc > 0.99, "{inside:?}");
+        assert!(edge.residual > 10.0 * inside.residual && edge.zncc < inside.zncc, "{edge:?} vs {inside:?}");
+    }
+
     #[test]
     fn flat_patches_and_bad_rows_fail_and_bad_parameters_are_errors() {
         let (w, h) = (64, 64);
@@ -718,7 +768,8 @@ mod tests {
         let t = GrayImage::new(&tex, w, h, "anchor").unwrap();
         let out = refine_affine(&[t], &t, &[0, 0], &[[f64::NAN, 30.0], [30.0, 30.0]], &[id, id], &[[30.0, 30.0], [30.2, 29.9]], &RefineParams::default()).unwrap();
         assert!(out[0].is_none());
-        let o = out[1].unwrap();
+        let Refined { uv: o, zncc, .. } = out[1].unwrap();
+        assert!(zncc > 0.999, "the same image correlates perfectly: {zncc}");
         assert!((o[0] - 30.0).abs() < 0.02 && (o[1] - 30.0).abs() < 0.02, "{o:?}");
         assert!(refine_affine(&[t], &t, &[0], &[[1.0, 1.0]], &[], &[[1.0, 1.0]], &RefineParams::default()).is_err());
         let even = RefineParams { win: 20, ..RefineParams::default() };

@@ -117,6 +117,35 @@ def test_anchor_rotations_are_the_rotation_homographies_of_each_anchor():
         m.set_intrinsics([300.0, -1.0, 160.0, 120.0])
 
 
+def test_anchored_observations_carry_their_appearance_residual(turning_seq):
+    """Relative to the frame's median: ~1 for a typical track, 0 for a new detection
+    (its own anchor); the final BA leaves tracks far above it out."""
+    import cv2
+
+    _, frames = turning_seq
+    gray = [cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY) for f in frames[:6]]
+    m = make_matcher(Config.from_preset("anchored").frontend)
+    m.track(gray[0])
+    m.accept()
+    new = m.make_keyframe()
+    assert new.appearance is not None and np.all(new.appearance == 0)
+    for g in gray[1:]:
+        obs = m.track(g)
+        m.accept()
+    app = obs.appearance
+    assert app is not None and app.shape == (len(obs),)
+    measured = app[np.isfinite(app)]
+    assert len(measured) > 0.9 * len(obs)
+    assert np.median(measured) == pytest.approx(1.0, abs=0.05)
+    assert np.all(measured >= 0) and np.percentile(measured, 90) < 5
+    # Without the anchor refinement there is no measure.
+    plain = make_matcher(Config.from_preset("default").frontend)
+    plain.track(gray[0])
+    plain.accept()
+    assert plain.make_keyframe().appearance is None
+    assert plain.track(gray[1]).appearance is None
+
+
 def test_anchor_warp_config_is_validated():
     with pytest.raises(ValueError, match="anchor_warp"):
         Config.from_preset("default", frontend__anchor_warp="perspective")
@@ -144,9 +173,17 @@ def test_rust_anchor_refinement_recovers_a_shifted_patch_and_validates_its_input
     truth = anchor_uv + shift
     guess = truth + np.array([1.1, -0.8])     # a drifted chained estimate
     idx = np.zeros(len(anchor_uv), np.int64)
-    uv, ok = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess)
+    uv, ok, zncc, resid = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess)
     assert ok.all()
     assert np.abs(uv - truth).max() < 0.05, uv - truth
+    # Gain and offset do not count: the windows correlate, and what is left is the
+    # 8-bit rounding and interpolation (grey levels).
+    assert zncc.shape == (6,) and np.all(zncc > 0.99), zncc
+    assert np.all(resid < 2.0), resid
+    # Rows that fail (here: every patch is "flat" for this gradient floor) have none.
+    _, ok_f, zncc_f, resid_f = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+                                                        min_eig=1e9)
+    assert not ok_f.any() and np.all(np.isnan(zncc_f)) and np.all(np.isnan(resid_f))
     with pytest.raises(TypeError, match="current"):
         _core._klt_refine_affine([img], cur.astype(np.float32), idx, anchor_uv, guess)
     with pytest.raises(ValueError, match="anchors\\[0\\]"):
@@ -162,7 +199,7 @@ def test_rust_anchor_refinement_recovers_a_shifted_patch_and_validates_its_input
         bad[0, 0] = np.nan
         _core._klt_refine_affine([img], cur, idx, anchor_uv, bad)
     # The identity homography changes nothing; bad homographies are errors.
-    uv_h, ok_h = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
+    uv_h, ok_h, _, _ = _core._klt_refine_affine([img], cur, idx, anchor_uv, guess,
                                           homographies=np.eye(3)[None])
     assert ok_h.all() and np.abs(uv_h - uv).max() < 1e-6
     with pytest.raises(ValueError, match="homographies"):

@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 __all__ = [
     "Config", "FrontendConfig", "InitConfig", "TrackingConfig", "KeyframeConfig",
-    "MappingConfig", "BAConfig", "PRESETS", "FRONTENDS", "REFINEMENTS",
+    "MappingConfig", "BAConfig", "FinalBAConfig", "PRESETS", "FRONTENDS", "REFINEMENTS",
 ]
 
 FRONTENDS = ("klt", "orb", "sift", "learned")
@@ -349,6 +349,40 @@ class BAConfig:
                self.n_fixed_anchored)
 
 
+@dataclass
+class FinalBAConfig:
+    """Bundle adjustment over every recent frame's tracks when the trajectory is read
+    (``Odometry.finish``; ``mambavo.final_ba``). The window BA sees keyframes only, and
+    a non-keyframe is placed relative to them; on rotation-dominant motion each frame adds
+    little translation, and the frames between keyframes hold most of the constraints."""
+
+    #: The last this many frames are refined (their tracks kept in a bounded history);
+    #: 0: off.
+    frames: int = 0
+    #: Levenberg-Marquardt iterations.
+    iterations: int = 50
+    #: Huber threshold on the residual (pixels).
+    huber_px: float = 1.5
+    #: A track with an observation whose patch differs from its anchor's (the front end's
+    #: appearance residual, ``Observations.appearance``; KLT's anchor refinement gives
+    #: it) by more than this many times its frame's median is left out: a corner formed by
+    #: an occluding edge over the background slides along the edge, a structured error
+    #: the BA would fit instead of averaging out. 0 keeps every track.
+    appearance_ratio: float = 2.0
+    #: Tracks seen in fewer frames are left out.
+    min_views: int = 3
+
+    def validate(self) -> None:
+        _integers(self, "frames", "iterations", "min_views")
+        _non_negative(self, "frames", "appearance_ratio")
+        _positive(self, "iterations", "huber_px")
+        _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
+               self.frames)
+        _check(self.min_views >= 2, "final_ba.min_views", "an integer >= 2", self.min_views)
+        _check(self.appearance_ratio == 0 or self.appearance_ratio >= 1,
+               "final_ba.appearance_ratio", "0 (off) or a number >= 1", self.appearance_ratio)
+
+
 def merge_overrides(obj: Any, overrides: Mapping[str, Any], sections: Mapping[str, type],
                     what: str, *, shorthands: Optional[Mapping[str, str]] = None,
                     coerce: Optional[Callable[[str, Dict[str, Any]], Dict[str, Any]]] = None
@@ -405,6 +439,7 @@ _SECTIONS: Dict[str, type] = {
     "keyframe": KeyframeConfig,
     "mapping": MappingConfig,
     "ba": BAConfig,
+    "final_ba": FinalBAConfig,
 }
 
 
@@ -418,6 +453,7 @@ class Config:
     keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     ba: BAConfig = field(default_factory=BAConfig)
+    final_ba: FinalBAConfig = field(default_factory=FinalBAConfig)
     #: ``none`` (robust BA with the matcher's weights) or ``gmm`` (the Geometric Mamba
     #: Module's refinement with the shipped or ``frontend.weights`` checkpoint).
     refine: str = "none"
@@ -509,9 +545,21 @@ def _anchored() -> Config:
     )
 
 
+def _anchored_ba() -> Config:
+    """``anchored`` and the final bundle adjustment over the last 1,000 frames' tracks
+    when the trajectory is read (``final_ba``; ``Odometry.finish``): the poses that
+    ``track`` returns are the same, the trajectory of ``finish`` is refined. Measured
+    (session 15, the shared 2-core box): within 1 % on all 10 rotation-heavy sequences
+    at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
+    640x480, mixed at 320x240 (README, accuracy)."""
+    cfg = _anchored()
+    cfg.final_ba = FinalBAConfig(frames=1000)
+    return cfg
+
+
 #: Named presets: functions returning a fresh :class:`Config`.
 PRESETS = {"default": _default, "fast": _fast, "accurate": _accurate,
-           "anchored": _anchored}
+           "anchored": _anchored, "anchored_ba": _anchored_ba}
 
 
 def preset_names() -> Tuple[str, ...]:

@@ -28,6 +28,7 @@ import numpy as np
 from .config import Config
 from .data.camera import Camera
 from .eval.trajectory import Trajectory
+from .final_ba import TrackHistory, refine_poses
 from .frontends import Observations, make_matcher
 from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
@@ -227,6 +228,10 @@ class Odometry:
         # (linked to the next keyframe by keyframe.place_between).
         self._since_keyframe: List[Tuple[_Frame, np.ndarray]] = []
         self._matcher_T: Optional[np.ndarray] = None  # T_cw of the matcher's last frame
+        # Every recent frame's accepted observations, for the final BA (final_ba.frames).
+        self._history: Optional[TrackHistory] = None
+        if config.final_ba.frames > 0:
+            self._history = TrackHistory(config.final_ba.frames)
         self._stats: Dict[str, Any] = dict(reinitialisations=0, ba_runs=0, ba_failures=0,
                                            keyframes=0, backend=solver_backend())
 
@@ -429,7 +434,7 @@ class Odometry:
         uv[sel] = uv_t
         # Weight 0 = the GMM rejects the match; keep it positive (the BA's information).
         weights[sel] = weights[sel] * np.clip(w, 1e-3, 1.0)
-        return Observations(obs.ids, uv, weights, obs.information)
+        return Observations(obs.ids, uv, weights, obs.information, obs.appearance)
 
     def _keyframe_to_loop_closer(self, kf, X: np.ndarray) -> None:
         """``graph.on_evict``: a keyframe left the window (its pose is final): queue it."""
@@ -557,6 +562,7 @@ class Odometry:
                 T_cw[i] = self._relative_pose(f, hist)
                 placed[i] = True
         placed &= np.all(np.isfinite(T_cw.reshape(n, -1)), axis=1)
+        refined = self._final_ba(T_cw, placed)
         T_wc = np.zeros_like(T_cw)
         if placed.any():
             T_wc[placed] = invert(T_cw[placed])
@@ -581,6 +587,10 @@ class Odometry:
         not_placed = [FrameReport(f.index, f.timestamp, f.reason or f.status)
                       for f, p in zip(self._frames, placed) if not p]
         kf_idx, kf_poses = self.keyframe_poses()
+        if refined:
+            row = {f.index: i for i, f in enumerate(self._frames)}
+            kf_poses = np.array([to_pose7(T_wc[row[k]]) if k in refined else p
+                                 for k, p in zip(kf_idx.tolist(), kf_poses)]).reshape(-1, 7)
         kf_ts = np.array([hist[f].timestamp for f in kf_idx]) if len(kf_idx) else None
         xyz, rgb = self.point_cloud()
         traj = Trajectory(T_wc if n else np.eye(4)[None], ts if n else np.zeros(1),
@@ -597,6 +607,25 @@ class Odometry:
             stats=stats)
 
     # --- helpers --------------------------------------------------------------------------
+    def _remember(self, index: int, obs: Observations) -> None:
+        """Keeps frame ``index``'s accepted observations for the final BA."""
+        if self._history is not None and len(obs):
+            self._history.add(index, obs)
+
+    def _final_ba(self, T_cw: np.ndarray, placed: np.ndarray) -> set:
+        """Refines ``T_cw`` (rows of ``self._frames``) in place by the final BA over the
+        history (``final_ba``); not with loop closure, whose corrections join frames that
+        no track links. Returns the indices of the refined frames."""
+        if self._history is None or self._closer is not None or len(self._history) < 3:
+            return set()
+        row = {f.index: i for i, f in enumerate(self._frames)}
+        poses = {f.index: T_cw[row[f.index]] for f, p in zip(self._frames, placed) if p}
+        res = refine_poses(self._history, poses, self.K, self.config.final_ba)
+        for index, T in res.T_cw.items():
+            T_cw[row[index]] = T
+        self._stats["final_ba"] = res.summary()
+        return set(res.T_cw)
+
     @staticmethod
     def _relative_pose(rec: _Frame, hist) -> np.ndarray:
         """T_cw of a relative frame: from its reference keyframe, and when it has one in
@@ -710,6 +739,9 @@ class Odometry:
         self._anchor_speed = speed if speed and speed > 0 else None
         self.graph.reset()
         self.matcher.reset()
+        if self._history is not None:
+            # The new map's tracks never meet the old one's.
+            self._history.clear()
         self._link_to_next_keyframe(None)
         if self._refiner is not None:
             self._refiner.reset()
@@ -733,6 +765,7 @@ class Odometry:
             tracked = self.matcher.track(gray)
         self.matcher.accept()
         obs = Observations.concat(tracked, self.matcher.make_keyframe())
+        self._remember(rec.index, obs)
         self._init_last = obs
         if len(obs) < self.config.init.min_tracks:
             self.matcher.reset()
@@ -854,6 +887,7 @@ class Odometry:
             self.matcher.accept(keep)
             rec.kind = "pending"
             rec.obs = obs.subset(keep)
+            self._remember(rec.index, rec.obs)
             ref["pending"].append(rec)
             return self._result(rec, self._predict(rec.index), False, INITIALISING, 0, False,
                                 f"waiting for parallax ({tv.parallax_deg:.2f} deg)")
@@ -1047,6 +1081,7 @@ class Odometry:
         obs_k = obs.subset(keep)
         new = self.matcher.make_keyframe()
         obs1 = Observations.concat(obs_k, new)
+        self._remember(rec.index, obs1)
         g = self.graph
         # Points of the two-view solution (world frame), hosted in the reference frame.
         tri = tv.triangulated & tv.inliers & np.isfinite(tv.points1[:, 2]) & \
@@ -1393,6 +1428,7 @@ class Odometry:
         self.matcher.accept(keep)
         self._matcher_T = T
         obs_k = obs.subset(keep)
+        self._remember(rec.index, obs_k)
         status = RECOVERED if self._recovering else TRACKING
         if is_kf:
             # A forced keyframe's pose comes from the two-view recovery, whose error is
@@ -1401,6 +1437,7 @@ class Odometry:
             if len(g.window_frames) >= self.config.keyframe.window:
                 self._place_waiting_before()
             new = self.matcher.make_keyframe()
+            self._remember(rec.index, new)
             allobs = Observations.concat(obs_k, new)
             g.add_keyframe(rec.index, rec.timestamp, T, allobs,
                            self._colours_at(colour, gray, allobs.uv),

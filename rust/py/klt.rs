@@ -7,8 +7,8 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyList;
 
-/// The refined pixels and which rows succeeded.
-type Refined<'py> = (Bound<'py, PyArrayDyn<f64>>, Bound<'py, PyArray1<bool>>);
+/// The refined pixels, which rows succeeded and their windows' correlation.
+type Refined<'py> = (Bound<'py, PyArrayDyn<f64>>, Bound<'py, PyArray1<bool>>, Bound<'py, PyArrayDyn<f64>>, Bound<'py, PyArrayDyn<f64>>);
 
 fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<[f64; 2]>> {
     let rows = float_rows(obj, name, &[2], false)?;
@@ -17,13 +17,17 @@ fn points(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<[f64; 2]>> {
 
 /// _klt_refine_affine(anchors: list of (H, W) uint8, current (H, W) uint8, anchor_of (N,)
 /// int64, anchor_uv (N, 2), guess (N, 2), neighbours=8, win=21, margin=6, max_iter=30,
-/// eps=0.01, min_eig=0.01, homographies=None) -> (uv (N, 2) float64, ok (N,) bool).
+/// eps=0.01, min_eig=0.01, homographies=None) -> (uv (N, 2) float64, ok (N,) bool,
+/// zncc (N,) float64, residual (N,) float64).
 ///
 /// Refines each track against its anchor image's patch warped by the local affine motion
 /// of its `neighbours` nearest tracks of the same anchor (see `mambavo.frontends.klt`);
 /// with `homographies` ((A, 3, 3), one per anchor image: current pixels to anchor pixels)
 /// by that homography and the local affine correction of what it leaves. Rows that fail
-/// keep their guess and have ok False. The GIL is released.
+/// keep their guess and have ok False, zncc and residual NaN; `zncc` is the zero-mean
+/// normalised cross-correlation of the refined window with the warped anchor patch and
+/// `residual` the RMS (grey levels) of what the patch's best gain and offset leave of the
+/// window. The GIL is released.
 #[pyfunction]
 #[pyo3(signature = (anchors, current, anchor_of, anchor_uv, guess, neighbours=8, win=21, margin=6, max_iter=30, eps=0.01, min_eig=0.01, homographies=None))]
 #[allow(clippy::too_many_arguments)]
@@ -77,8 +81,10 @@ fn _klt_refine_affine<'py>(
         })
         .map_err(to_py_err)?;
     let ok: Vec<bool> = out.iter().map(|o| o.is_some()).collect();
-    let uv: Vec<f64> = out.iter().zip(&g).flat_map(|(o, g)| o.unwrap_or(*g)).collect();
-    Ok((to_numpy(py, uv, vec![g.len(), 2])?, to_numpy_bool(py, ok)))
+    let uv: Vec<f64> = out.iter().zip(&g).flat_map(|(o, g)| o.map_or(*g, |r| r.uv)).collect();
+    let zncc: Vec<f64> = out.iter().map(|o| o.map_or(f64::NAN, |r| r.zncc as f64)).collect();
+    let residual: Vec<f64> = out.iter().map(|o| o.map_or(f64::NAN, |r| r.residual as f64)).collect();
+    Ok((to_numpy(py, uv, vec![g.len(), 2])?, to_numpy_bool(py, ok), to_numpy(py, zncc, vec![g.len()])?, to_numpy(py, residual, vec![g.len()])?))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

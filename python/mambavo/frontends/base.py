@@ -36,12 +36,16 @@ class Observations:
     ``weights`` (N,) float64 confidence (> 0; the BA information per pixel) and optionally
     ``information`` (N, 3) float64 ``[i_xx, i_yy, i_xy]``: the shape of each observation's
     2x2 information, scaled by its weight (None: isotropic, ``[1, 1, 0]``); see
-    :func:`structure_information`."""
+    :func:`structure_information`; optionally ``appearance`` (N,) float64: how much each
+    patch differs from its anchor's, relative to the frame's median (KLT's anchor
+    refinement; 0 for a new detection, NaN where not measured, None: no front end's
+    measure)."""
 
     ids: np.ndarray
     uv: np.ndarray
     weights: np.ndarray
     information: Optional[np.ndarray] = None
+    appearance: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -50,6 +54,8 @@ class Observations:
                              f"weights {self.weights.shape}")
         if self.information is not None and self.information.shape != (n, 3):
             raise ValueError(f"observations: {n} ids, information {self.information.shape}")
+        if self.appearance is not None and self.appearance.shape != (n,):
+            raise ValueError(f"observations: {n} ids, appearance {self.appearance.shape}")
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -62,15 +68,25 @@ class Observations:
 
     def subset(self, mask: np.ndarray) -> "Observations":
         info = None if self.information is None else self.information[mask]
-        return Observations(self.ids[mask], self.uv[mask], self.weights[mask], info)
+        app = None if self.appearance is None else self.appearance[mask]
+        return Observations(self.ids[mask], self.uv[mask], self.weights[mask], info, app)
+
+    def appearance_or_unknown(self) -> np.ndarray:
+        """``appearance``, or NaN (not measured) rows when there is none."""
+        if self.appearance is not None:
+            return self.appearance
+        return np.full(len(self.ids), np.nan)
 
     @staticmethod
     def concat(a: "Observations", b: "Observations") -> "Observations":
         info = None
         if a.information is not None or b.information is not None:
             info = np.concatenate([a.information_or_isotropic(), b.information_or_isotropic()])
+        app = None
+        if a.appearance is not None or b.appearance is not None:
+            app = np.concatenate([a.appearance_or_unknown(), b.appearance_or_unknown()])
         return Observations(np.concatenate([a.ids, b.ids]), np.concatenate([a.uv, b.uv]),
-                            np.concatenate([a.weights, b.weights]), info)
+                            np.concatenate([a.weights, b.weights]), info, app)
 
 
 _MIN_WEAK = 1e-2

@@ -86,12 +86,14 @@ class KLTMatcher:
                     p1, ok = p1b, okb
         uv = p1.reshape(-1, 2).astype(np.float32)
         ok &= np.all(np.isfinite(uv), axis=1)
+        self._appearance = None
         if self.cfg.anchor_refine and ok.any():
             refine = self._refine_affine if self.cfg.anchor_warp == "affine" else self._refine
             uv, ok = refine(gray, uv, ok)
         ok &= in_bounds(uv, gray.shape, self.cfg.border)
         self._pending = (gray, ok, uv)
-        return self._observations(gray, self._ids[ok].copy(), uv[ok].astype(np.float64))
+        app = None if self._appearance is None else self._appearance[ok]
+        return self._observations(gray, self._ids[ok].copy(), uv[ok].astype(np.float64), app)
 
     def accept(self, keep: Optional[np.ndarray] = None) -> None:
         if self._pending is None:
@@ -140,14 +142,16 @@ class KLTMatcher:
         self._uv = np.concatenate([self._uv, uv])
         self._anchor = np.concatenate([self._anchor, np.full(len(uv), a, np.int64)])
         self._anchor_uv = np.concatenate([self._anchor_uv, uv])
-        return self._observations(self._gray, ids.copy(), uv.astype(np.float64))
+        app = np.zeros(len(ids)) if self.cfg.anchor_warp == "affine" else None
+        return self._observations(self._gray, ids.copy(), uv.astype(np.float64), app)
 
     # --- helpers --------------------------------------------------------------------------
-    def _observations(self, gray: np.ndarray, ids: np.ndarray, uv: np.ndarray) -> Observations:
+    def _observations(self, gray: np.ndarray, ids: np.ndarray, uv: np.ndarray,
+                      appearance: Optional[np.ndarray] = None) -> Observations:
         info = None
         if self.cfg.structure_ratio > 0:
             info = structure_information(gray, uv, self.cfg.win_size, self.cfg.structure_ratio)
-        return Observations(ids, uv, np.ones(len(ids)), info)
+        return Observations(ids, uv, np.ones(len(ids)), info, appearance)
 
     def _normalise(self, gray: np.ndarray) -> np.ndarray:
         """Global gain and offset normalisation (mean 128, std 48): Lucas-Kanade assumes
@@ -298,12 +302,19 @@ class KLTMatcher:
                                  "set_intrinsics([fx, fy, cx, cy]) first (Odometry does)")
             homographies = self._anchor_rotations(anchor_of, self._anchor_uv[idx], uv[idx],
                                                   len(keys))
-        res, good = _core._klt_refine_affine(
+        res, good, _zncc, resid = _core._klt_refine_affine(
             [self._anchors[int(k)] for k in keys], np.ascontiguousarray(gray),
             anchor_of.astype(np.int64), self._anchor_uv[idx].astype(np.float64),
             uv[idx].astype(np.float64), neighbours=self.cfg.anchor_neighbours,
             win=self.cfg.win_size, homographies=homographies)
+        # The appearance residual relative to the frame's median: image noise, blur and
+        # low contrast move every patch's residual (and correlation) alike.
+        ratio = np.full(len(idx), np.nan)
+        if good.any():
+            ratio[good] = resid[good] / max(float(np.median(resid[good])), 1e-6)
         d = np.linalg.norm(res - uv[idx], axis=1)
         good &= d < self.cfg.anchor_tolerance_px
+        self._appearance = np.full(len(uv), np.nan)
+        self._appearance[idx] = ratio
         out[idx[good]] = res[good].astype(np.float32)
         return out, ok

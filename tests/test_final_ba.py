@@ -1,0 +1,260 @@
+"""The final bundle adjustment (mambavo.final_ba): known poses recovered from perturbed
+starts, structured track errors left out by their appearance, disconnected frames left
+out, the bounded history, and its use by Odometry.finish."""
+
+import numpy as np
+import pytest
+
+from mambavo import Odometry
+from mambavo.config import Config, FinalBAConfig
+from mambavo.final_ba import TrackHistory, refine_poses
+from mambavo.frontends.base import Observations
+
+
+def so3_exp(phi):
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(phi, np.float64).reshape(3, 1))[0]
+
+
+K = np.array([300.0, 300.0, 160.0, 120.0])
+W, H = 320, 240
+
+
+def _pose_cw(R_wc, c):
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ c
+    return T
+
+
+def _scene(frames=30, points=400, seed=0):
+    """A camera turning 1 deg per frame about y while moving 3 cm per frame, points
+    1.5-5 m ahead; each point is tracked over 12 consecutive frames (staggered starts)."""
+    rng = np.random.default_rng(seed)
+    T = [_pose_cw(so3_exp(np.array([0.0, np.radians(1.0) * k, 0.0])),
+                  np.array([0.03 * k, 0.006 * k, 0.012 * k])) for k in range(frames)]
+    start = rng.integers(0, frames - 11, points)
+    X = np.empty((points, 3))
+    for i, s in enumerate(start):
+        # A point in view of its first frame, at depth 1.5-5.
+        Twc = np.linalg.inv(T[s])
+        uv = rng.uniform([20, 20], [W - 20, H - 20])
+        ray = np.array([(uv[0] - K[2]) / K[0], (uv[1] - K[3]) / K[1], 1.0])
+        X[i] = Twc[:3, :3] @ (ray * rng.uniform(1.5, 5.0)) + Twc[:3, 3]
+    return np.array(T), X, start
+
+
+def _observe(T, X, start, noise=0.3, seed=1, drift=None):
+    """Per frame: the Observations of the points tracked there (track id = point)."""
+    rng = np.random.default_rng(seed)
+    per_frame = []
+    for k, Tk in enumerate(T):
+        ids = np.nonzero((start <= k) & (k < start + 12))[0]
+        Pc = X[ids] @ Tk[:3, :3].T + Tk[:3, 3]
+        uv = K[:2] * Pc[:, :2] / Pc[:, 2:3] + K[2:]
+        uv += rng.normal(0.0, noise, uv.shape)
+        app = np.ones(len(ids))
+        if drift is not None:
+            bad = np.isin(ids, drift)
+            age = k - start[ids]
+            # A track that slides along an edge: a coherent offset growing with its age,
+            # and a residual far above the frame's median once it has grown.
+            uv[bad, 0] += 0.4 * age[bad]
+            app[bad & (age >= 4)] = 6.0
+        per_frame.append(Observations(ids.astype(np.int64), uv, np.ones(len(ids)),
+                                      appearance=app))
+    return per_frame
+
+
+def _history(per_frame, first=0):
+    h = TrackHistory(1000)
+    for k, obs in enumerate(per_frame):
+        h.add(first + k, obs)
+    return h
+
+
+def _perturbed(T, seed=2, rot_deg=0.5, trans=0.05):
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, Tk in enumerate(T):
+        if k == 0:
+            out[k] = Tk.copy()
+            continue
+        D = np.eye(4)
+        D[:3, :3] = so3_exp(np.radians(rot_deg) * rng.normal(size=3) / np.sqrt(3))
+        D[:3, 3] = trans * rng.normal(size=3) / np.sqrt(3)
+        out[k] = D @ Tk
+    return out
+
+
+def _centre_error(T_true, T_est):
+    """RMS camera-centre error after scaling the estimate's centres about the first
+    (the gauge refine_poses keeps: the first pose and the start's scale)."""
+    c = np.array([-Tk[:3, :3].T @ Tk[:3, 3] for Tk in T_true])
+    e = np.array([-T_est[k][:3, :3].T @ T_est[k][:3, 3] for k in range(len(T_true))])
+    d, f = c - c[0], e - e[0]
+    s = np.sum(d * f) / np.sum(f * f)
+    return float(np.sqrt(np.mean(np.sum((s * f - d) ** 2, axis=1))))
+
+
+def _rotation_error_deg(T_true, T_est):
+    errs = []
+    for k in range(len(T_true)):
+        R = T_est[k][:3, :3] @ T_true[k][:3, :3].T
+        errs.append(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return float(np.max(errs))
+
+
+def test_refine_poses_recovers_known_poses_from_a_perturbed_start():
+    T, X, start = _scene()
+    init = _perturbed(T)
+    res = refine_poses(_history(_observe(T, X, start, noise=0.0)), init, K,
+                       FinalBAConfig(frames=1000, iterations=50))
+    assert res.status == "converged", res.summary()
+    assert sorted(res.T_cw) == list(range(len(T)))
+    assert res.final_cost < 1e-9 * res.initial_cost
+    # Exact tracks: the poses (the start 5 cm and 0.5 deg off per frame) come back.
+    assert _centre_error(T, init) > 0.03
+    assert _centre_error(T, res.T_cw) < 1e-5 and _rotation_error_deg(T, res.T_cw) < 1e-4
+    np.testing.assert_allclose(res.T_cw[0], init[0], atol=1e-12)   # the gauge stays
+    # The scale is the start's: the centres' offsets from the first, least squares.
+    c = lambda P: np.array([-P[k][:3, :3].T @ P[k][:3, 3] for k in range(len(T))])
+    d_init, d_res = c(init) - c(init)[0], c(res.T_cw) - c(res.T_cw)[0]
+    assert abs(np.sum(d_init * d_res) / np.sum(d_res * d_res) - 1.0) < 1e-9
+
+
+def test_from_a_perturbed_start_the_noisy_solve_reaches_its_minimum_at_the_truth():
+    T, X, start = _scene(seed=9)
+    hist = _history(_observe(T, X, start, noise=0.3))
+    cfg = FinalBAConfig(frames=1000, iterations=50)
+    at_truth = refine_poses(hist, {k: Tk.copy() for k, Tk in enumerate(T)}, K, cfg)
+    from_start = refine_poses(hist, _perturbed(T), K, cfg)
+    assert from_start.initial_cost > 20 * at_truth.initial_cost
+    assert from_start.final_cost == pytest.approx(at_truth.final_cost, rel=1e-6)
+    # The same minimum: the same rotations, and the same centres up to the scale that
+    # each takes back from its start.
+    a = [at_truth.T_cw[k] for k in range(len(T))]
+    assert _rotation_error_deg(a, from_start.T_cw) < 1e-4
+    assert _centre_error(a, from_start.T_cw) < 1e-5
+
+
+def test_tracks_with_a_large_appearance_residual_are_left_out():
+    T, X, start = _scene(seed=3)
+    rng = np.random.default_rng(4)
+    drift = rng.choice(len(X), size=len(X) // 5, replace=False)
+    per_frame = _observe(T, X, start, drift=drift)
+    init = {k: Tk.copy() for k, Tk in enumerate(T)}
+    kept = refine_poses(_history(per_frame), init, K, FinalBAConfig(frames=1000))
+    every = refine_poses(_history(per_frame), init, K,
+                         FinalBAConfig(frames=1000, appearance_ratio=0.0))
+    assert kept.left_out > 0 and every.left_out == 0
+    # Every observation of a sliding track goes, not only those after its residual grew.
+    n_drift_obs = sum(int(np.isin(o.ids, drift).sum()) for o in per_frame)
+    assert kept.left_out == n_drift_obs
+    # The same solve as on the tracks without the sliding ones ...
+    clean = [o.subset(~np.isin(o.ids, drift)) for o in per_frame]
+    alone = refine_poses(_history(clean), init, K, FinalBAConfig(frames=1000))
+    for k in range(len(T)):
+        np.testing.assert_allclose(kept.T_cw[k], alone.T_cw[k], atol=1e-9)
+    # ... where keeping them moves the centres away from the truth.
+    e_kept, e_every = _centre_error(T, kept.T_cw), _centre_error(T, every.T_cw)
+    assert e_every > 1.5 * e_kept, (e_kept, e_every)
+
+
+def test_frames_not_linked_to_the_latest_and_unplaced_frames_are_left_out():
+    T, X, start = _scene(seed=5)
+    per_frame = _observe(T, X, start)
+    # Five earlier frames whose tracks never meet the later ones' (a restarted bootstrap).
+    early = [Observations(o.ids + 10_000, o.uv, o.weights, appearance=o.appearance)
+             for o in per_frame[:5]]
+    hist = TrackHistory(1000)
+    for k, o in enumerate(early + per_frame):
+        hist.add(k, o)
+    init = {k + 5: Tk.copy() for k, Tk in enumerate(_perturbed(T, seed=6).values())}
+    for k in range(5):
+        init[k] = T[k].copy()
+    del init[12]                                     # a frame the tracker did not place
+    res = refine_poses(hist, init, K, FinalBAConfig(frames=1000))
+    assert set(res.T_cw) == set(range(5, 5 + len(T))) - {12}, sorted(res.T_cw)
+    T_est = [res.T_cw.get(k + 5, T[k]) for k in range(len(T))]
+    assert _centre_error(T, T_est) < 3e-3
+
+
+def test_too_little_to_solve_leaves_the_poses_alone():
+    T, X, start = _scene(frames=14)
+    per_frame = _observe(T, X, start)
+    hist = _history(per_frame[:2])
+    res = refine_poses(hist, {0: T[0], 1: T[1]}, K, FinalBAConfig(frames=10))
+    assert res.T_cw == {} and res.status == "too_few_frames"
+    # Nothing placed: nothing to refine.
+    assert refine_poses(_history(per_frame), {}, K, FinalBAConfig(frames=10)).T_cw == {}
+
+
+def test_a_solve_that_turns_a_frame_far_from_the_tracker_is_refused():
+    T, X, start = _scene(seed=7)
+    hist = _history(_observe(T, X, start))
+    init = _perturbed(T, seed=8, rot_deg=12.0, trans=0.0)
+    res = refine_poses(hist, init, K, FinalBAConfig(frames=1000))
+    assert res.T_cw == {} and res.status.startswith("refused"), res.summary()
+
+
+def test_track_history_is_bounded_and_merges_a_frame_added_twice():
+    h = TrackHistory(3)
+    obs = lambda ids: Observations(np.asarray(ids, np.int64),
+                                   np.zeros((len(ids), 2)), np.ones(len(ids)))
+    for k in range(5):
+        h.add(k, obs([k, k + 1]))
+    assert len(h) == 3 and [f[0] for f in h.frames()] == [2, 3, 4]
+    h.add(4, obs([5, 6, 7]))               # a keyframe's new detections after its tracks
+    ids = dict((i, ids) for i, ids, _, _ in h.frames())[4]
+    assert ids.tolist() == [4, 5, 6, 7]
+    app = dict((i, a) for i, _, _, a in h.frames())[4]
+    assert np.all(np.isnan(app))           # not measured
+    h.clear()
+    assert len(h) == 0
+    with pytest.raises(ValueError, match="max_frames"):
+        TrackHistory(0)
+
+
+@pytest.mark.parametrize("bad", [dict(frames=2), dict(frames=-1), dict(frames=1.5),
+                                 dict(appearance_ratio=0.5), dict(iterations=0),
+                                 dict(min_views=1), dict(huber_px=0.0)])
+def test_bad_final_ba_config_is_rejected(bad):
+    with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
+        Config(final_ba=FinalBAConfig(**bad))
+    with pytest.raises(ValueError):
+        Odometry(camera=K, **{f"final_ba__{k}": v for k, v in bad.items()})
+
+
+def test_finish_refines_the_trajectory_and_leaves_the_tracked_poses_alone():
+    from mambavo.data.synthetic import make_sequence
+    from mambavo.eval import ate
+
+    seq = make_sequence(0, 90, width=320, height=240, motion="rotation", scene="boxes",
+                        noise=1.0, rates=(0.21, 0.73, 0.3))
+    frames = list(seq)
+    tracked, results = {}, {}
+    for preset in ("anchored", "anchored_ba"):
+        odo = Odometry(camera=seq.camera, preset=preset)
+        tracked[preset] = np.array([odo.track(f.image, f.timestamp).pose for f in frames])
+        results[preset] = odo.finish()
+        if preset == "anchored_ba":
+            again = odo.finish()
+    np.testing.assert_array_equal(tracked["anchored"], tracked["anchored_ba"])
+    plain, refined = results["anchored"], results["anchored_ba"]
+    assert "final_ba" not in plain.stats
+    info = refined.stats["final_ba"]
+    assert info["status"] in ("converged", "max_iterations"), info
+    assert info["frames"] >= 80 and info["left_out"] > 0
+    m = refined.trajectory.matrices
+    assert np.all(np.isfinite(m)) and not np.allclose(m, plain.trajectory.matrices)
+    np.testing.assert_allclose(again.trajectory.matrices, m)
+    # The keyframes' poses are the refined trajectory's.
+    row = refined.keyframe_indices
+    np.testing.assert_allclose(refined.keyframes.matrices, m[row], atol=1e-9)
+    gt = seq.ground_truth
+    a_plain = ate(gt, plain.trajectory).rmse / gt.path_length
+    a_ref = ate(gt, refined.trajectory).rmse / gt.path_length
+    # Measured (session 15): 1.73 % -> 0.84 % of the path.
+    assert a_ref < 0.01 and a_ref < 0.7 * a_plain, (a_plain, a_ref)
