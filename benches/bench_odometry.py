@@ -146,7 +146,11 @@ def bench_memory(n_frames: int, out: dict, width: int = 640, height: int = 480,
                   f"({trimmed[i + 1]:.1f} after malloc_trim), "
                   f"{odo.graph.num_points} live points, {len(odo.graph.keyframes)} window "
                   f"keyframes, {len(odo.graph.history)} keyframes in the history", flush=True)
+    hist = getattr(odo, "_history", None)
+    hist_mib = hist.nbytes / 2**20 if hist is not None else 0.0
+    t0 = time.perf_counter()
     res = odo.finish()
+    finish_s = time.perf_counter() - t0
     # Per-frame records: a small object and a 4x4 relative pose each.
     per_frame = sys.getsizeof(odo._frames[-1]) + 4 * 4 * 8 + 112
     traj_mib = (n_frames - 200) * per_frame / 2**20
@@ -156,12 +160,17 @@ def bench_memory(n_frames: int, out: dict, width: int = 640, height: int = 480,
                          rss_trimmed_mib=trimmed, growth_trimmed_mib=growth_t,
                          growth_mib=growth, growth_percent=100 * growth / marks[200],
                          trajectory_records_mib=traj_mib, placed=int(res.placed.sum()),
-                         points_in_cloud=len(res.points))
+                         points_in_cloud=len(res.points), finish_seconds=finish_s,
+                         final_ba_history_mib=hist_mib,
+                         final_ba=res.stats.get("final_ba"))
     print(f"memory: RSS {marks[200]:.1f} MiB after frame 200, {marks[n_frames]:.1f} MiB after "
           f"frame {n_frames}: {growth:+.1f} MiB ({100 * growth / marks[200]:+.1f} %; "
           f"{growth_t:+.1f} MiB, {100 * growth_t / trimmed[200]:+.1f} % after malloc_trim); the "
           f"trajectory records account for about {traj_mib:.2f} MiB, the exported point cloud "
-          f"holds {len(res.points)} points ({len(res.points) * 27 / 2**20:.2f} MiB)")
+          f"holds {len(res.points)} points ({len(res.points) * 27 / 2**20:.2f} MiB); finish() "
+          f"took {finish_s:.2f} s" + (f" (final BA over a history of {hist_mib:.1f} MiB: "
+                                     f"{res.stats['final_ba']})"
+                                     if "final_ba" in res.stats else ""))
 
 
 def main(argv=None) -> int:

@@ -206,6 +206,7 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
     for k in range(5):
         h.add(k, obs([k, k + 1]))
     assert len(h) == 3 and [f[0] for f in h.frames()] == [2, 3, 4]
+    assert h.nbytes == 3 * 2 * (8 + 8 + 4)         # int64 id, 2 float32, float32
     h.add(4, obs([5, 6, 7]))               # a keyframe's new detections after its tracks
     ids = dict((i, ids) for i, ids, _, _ in h.frames())[4]
     assert ids.tolist() == [4, 5, 6, 7]

@@ -546,14 +546,15 @@ def _anchored() -> Config:
 
 
 def _anchored_ba() -> Config:
-    """``anchored`` and the final bundle adjustment over the last 1,000 frames' tracks
+    """``anchored`` and the final bundle adjustment over the last 300 frames' tracks
     when the trajectory is read (``final_ba``; ``Odometry.finish``): the poses that
     ``track`` returns are the same, the trajectory of ``finish`` is refined. Measured
     (session 15, the shared 2-core box): within 1 % on all 10 rotation-heavy sequences
     at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
     640x480, mixed at 320x240 (README, accuracy)."""
     cfg = _anchored()
-    cfg.final_ba = FinalBAConfig(frames=1000)
+    # 300: 3.5 s in finish() and 6 MiB of history (640x480); 1,000 frames took 80 s.
+    cfg.final_ba = FinalBAConfig(frames=300)
     return cfg
 
 

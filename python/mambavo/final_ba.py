@@ -67,6 +67,12 @@ class TrackHistory:
     def __len__(self) -> int:
         return len(self._order)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored arrays."""
+        return sum(f.ids.nbytes + f.uv.nbytes + f.appearance.nbytes
+                   for f in self._frames.values())
+
     def clear(self) -> None:
         self._order.clear()
         self._frames.clear()
@@ -109,10 +115,11 @@ class FinalBAResult:
     left_out: int = 0          # observations left out for their appearance
     initial_cost: float = float("nan")
     final_cost: float = float("nan")
+    iterations: int = 0
 
     def summary(self) -> Dict[str, object]:
         return dict(status=self.status, frames=self.frames, points=self.points,
-                    edges=self.edges, left_out=self.left_out,
+                    edges=self.edges, left_out=self.left_out, iterations=self.iterations,
                     initial_cost=self.initial_cost, final_cost=self.final_cost)
 
 
@@ -237,6 +244,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
                         host_pixels=pix[first_edge], max_iterations=int(cfg.iterations))
     out.frames, out.points, out.edges = len(rows), n_points, len(track)
     out.initial_cost, out.final_cost = float(res.initial_cost), float(res.final_cost)
+    out.iterations = int(res.iterations)
     out.status = str(res.status)
     if not (np.isfinite(res.final_cost) and res.final_cost <= res.initial_cost) or \
             out.status in ("degenerate", "no_progress") or \

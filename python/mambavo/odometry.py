@@ -542,7 +542,10 @@ class Odometry:
 
         Can be called at any time (it does not stop the tracker). With loop closure, the
         window's keyframes are handed to the loop closer too, its queue is drained and the
-        last correction is applied first."""
+        last correction is applied first. With ``final_ba.frames`` > 0 (preset
+        ``anchored_ba``) and no loop closure, the poses of the recent frames are those of
+        one bundle adjustment over all their tracks (``mambavo.final_ba``; the tracker's
+        own state is not changed, ``stats["final_ba"]`` says what it did)."""
         if self._closer is not None and self.graph is not None:
             self.graph.notify_window()
             self._closer.flush()
