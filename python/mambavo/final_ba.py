@@ -8,7 +8,7 @@ the window has long forgotten the early ones. This solve takes every frame of a 
 history with all the observations the tracker accepted, starts from the tracker's poses,
 and returns refined poses for the trajectory (DROID-SLAM likewise ends with a global BA
 and fills in the other frames; here every frame is in the problem, since a keyframes-only
-solve measured worse: docs/odometry.md, final bundle adjustment).
+solve measured worse: docs/odometry.md, known limitations, item 14).
 
 Observations whose patch no longer looks like its anchor's are left out (the front end's
 ``Observations.appearance``, relative to the frame's median): a corner formed by an
@@ -224,8 +224,8 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     rows = [rows[k] for k in kept_rows]
     # Host: the first frame that sees the point (edges are in frame order).
     _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
-    last_edge = np.zeros(len(first_edge), np.int64)
-    last_edge[point] = np.arange(len(point))            # the last write wins: last view
+    # The last view: the first occurrence in the reversed edges (same sorted track order).
+    last_edge = len(track) - 1 - np.unique(track[::-1], return_index=True)[1]
     n_points = len(first_edge)
     if n_points < 10:
         out.status = "too_few_points"
