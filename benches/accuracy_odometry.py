@@ -4,9 +4,12 @@
     python benches/accuracy_odometry.py --frontends klt orb --synthetic-seeds 0 1
     python benches/accuracy_odometry.py --json out.json
     python benches/accuracy_odometry.py --preset anchored --frontends klt --refine none
+    python benches/accuracy_odometry.py --preset anchored_ba --frontends klt --refine none \
+        --skip-real --motions rotation --rotation-rates 0.21 0.73 0.3 --size 640 480 \
+        --synthetic-seeds 0 1 2 3 4 5 6 7 8 9
 
 Rows: the real development sequences in ``../shared/data/sequences`` (when present) and
-synthetic sequences from :mod:`mambavo.data.synthetic` (320x240, 90 frames, room with
+synthetic sequences from :mod:`mambavo.data.synthetic` (320x240 or ``--size``, 90 frames, room with
 boxes, noise sigma 1; slow, fast and rotation-heavy motion; seeds from the command line).
 Columns: front end x refinement. Each cell: ATE RMSE after Sim(3) alignment over **all**
 frames (``mambavo.eval.ate``, as ``evo_ape -as``), as metres and as % of the ground-truth
@@ -72,6 +75,8 @@ def main(argv=None) -> int:
                    metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
                    help="rates of the rotation-heavy walk instead of the preset's, e.g. "
                         "0.21 0.73 0.3 (TUM fr1/360's)")
+    p.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"),
+                   help="synthetic image size (the same 70 deg field of view)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -86,7 +91,8 @@ def main(argv=None) -> int:
         rates = args.rotation_rates if motion == "rotation" else None
         label = motion if rates is None else f"{motion} {'/'.join(f'{v:g}' for v in rates)}"
         for seed in args.synthetic_seeds:
-            seq = make_sequence(seed=seed, num_frames=90, width=320, height=240,
+            seq = make_sequence(seed=seed, num_frames=90, width=args.size[0],
+                                height=args.size[1],
                                 motion=motion, scene="boxes", noise=1.0, rates=rates)
             rows.append((f"synthetic {label} s{seed}", seq.camera,
                          [seq[i] for i in range(len(seq))], seq.ground_truth))
