@@ -259,3 +259,20 @@ def test_finish_refines_the_trajectory_and_leaves_the_tracked_poses_alone():
     a_ref = ate(gt, refined.trajectory).rmse / gt.path_length
     # Measured (session 15): 1.73 % -> 0.84 % of the path.
     assert a_ref < 0.01 and a_ref < 0.7 * a_plain, (a_plain, a_ref)
+
+
+def test_anchored_ba_is_within_1_percent_on_the_fr360_rate_walk_at_640x480():
+    """The rotation-heavy walk at TUM fr1/360's rates, seed 8 at 640x480: the anchored
+    tracker 1.41 %, with the final BA 0.31 % of the path (session 15; README)."""
+    from mambavo.data.synthetic import make_sequence
+    from mambavo.eval import ate
+
+    seq = make_sequence(8, 90, width=640, height=480, motion="rotation", scene="boxes",
+                        noise=1.0, rates=(0.21, 0.73, 0.3))
+    odo = Odometry(camera=seq.camera, preset="anchored_ba")
+    for f in seq:
+        odo.track(f.image, f.timestamp)
+    res = odo.finish()
+    gt = seq.ground_truth
+    assert res.placed.all()
+    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
