@@ -32,7 +32,7 @@ import numpy as np
 from .config import FinalBAConfig
 from .frontends.base import Observations
 from .solvers import bundle_adjust
-from .vo_geometry import bearings, from_pose7, to_pose7
+from .vo_geometry import bearings, dlt_points, from_pose7, to_pose7
 
 __all__ = ["TrackHistory", "FinalBAResult", "refine_poses"]
 
@@ -123,23 +123,22 @@ class FinalBAResult:
                     initial_cost=self.initial_cost, final_cost=self.final_cost)
 
 
-def _triangulate(b_host: np.ndarray, b_other: np.ndarray, T_host: np.ndarray,
-                 T_other: np.ndarray) -> np.ndarray:
+def _host_depth(b_host: np.ndarray, b_other: np.ndarray, T_host: np.ndarray,
+                T_other: np.ndarray) -> np.ndarray:
     """Depth in the host camera of the DLT point of each pair of bearings (M, 3) seen
     from the per-pair poses ``T_cw`` (M, 4, 4); NaN where it is not in front of both."""
-    P1, P2 = T_host[:, :3], T_other[:, :3]
-    A = np.stack([b_host[:, 0, None] * P1[:, 2] - P1[:, 0],
-                  b_host[:, 1, None] * P1[:, 2] - P1[:, 1],
-                  b_other[:, 0, None] * P2[:, 2] - P2[:, 0],
-                  b_other[:, 1, None] * P2[:, 2] - P2[:, 1]], 1)
-    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-300
-    Xh = np.linalg.svd(A)[2][:, -1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = Xh[:, :3] / Xh[:, 3:4]
-        z1 = np.einsum("mj,mj->m", P1[:, 2, :3], X) + P1[:, 2, 3]
-        z2 = np.einsum("mj,mj->m", P2[:, 2, :3], X) + P2[:, 2, 3]
+    X = dlt_points(b_host, b_other, T_host[:, :3], T_other[:, :3])
+    with np.errstate(invalid="ignore"):
+        z1 = np.einsum("mj,mj->m", T_host[:, 2, :3], X) + T_host[:, 2, 3]
+        z2 = np.einsum("mj,mj->m", T_other[:, 2, :3], X) + T_other[:, 2, 3]
     good = np.all(np.isfinite(X), axis=1) & (z1 > 0) & (z2 > 0)
     return np.where(good, z1, np.nan)
+
+
+def _seen_enough(track: np.ndarray, min_views: int) -> np.ndarray:
+    """(E,) bool: the edges of tracks with at least ``min_views`` edges."""
+    _, point, views = np.unique(track, return_inverse=True, return_counts=True)
+    return views[point] >= min_views
 
 
 def _component_of_last(frame: np.ndarray, point: np.ndarray, n_frames: int) -> np.ndarray:
@@ -196,8 +195,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         keep &= ~np.isin(track, np.unique(track[~keep]))
     out.left_out = int(np.sum(~keep))
     frame, track, pix = frame[keep], track[keep], pix[keep]
-    _, point, views = np.unique(track, return_inverse=True, return_counts=True)
-    keep = views[point] >= cfg.min_views
+    keep = _seen_enough(track, cfg.min_views)
     frame, track, pix = frame[keep], track[keep], pix[keep]
     if len(track) == 0:
         out.status = "too_few_points"
@@ -213,8 +211,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         used[np.nonzero(used)[0][~linked]] = False
     keep = used[frame]
     frame, track, pix = frame[keep], track[keep], pix[keep]
-    _, point, views = np.unique(track, return_inverse=True, return_counts=True)
-    keep = views[point] >= cfg.min_views
+    keep = _seen_enough(track, cfg.min_views)
     frame, track, pix = frame[keep], track[keep], pix[keep]
     kept_rows = np.unique(frame)
     if len(kept_rows) < 3:
@@ -232,7 +229,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         return out
     T0 = np.array([T_cw[r[0]] for r in rows])
     host = frame[first_edge]
-    depth = _triangulate(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
+    depth = _host_depth(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
                          T0[host], T0[frame[last_edge]])
     med = np.nanmedian(depth) if np.any(np.isfinite(depth)) else 1.0
     # Little parallax triangulates poorly: such points start at the median depth.

@@ -591,8 +591,7 @@ class Odometry:
                       for f, p in zip(self._frames, placed) if not p]
         kf_idx, kf_poses = self.keyframe_poses()
         if refined:
-            row = {f.index: i for i, f in enumerate(self._frames)}
-            kf_poses = np.array([to_pose7(T_wc[row[k]]) if k in refined else p
+            kf_poses = np.array([to_pose7(T_wc[k]) if k in refined else p
                                  for k, p in zip(kf_idx.tolist(), kf_poses)]).reshape(-1, 7)
         kf_ts = np.array([hist[f].timestamp for f in kf_idx]) if len(kf_idx) else None
         xyz, rgb = self.point_cloud()
@@ -616,16 +615,15 @@ class Odometry:
             self._history.add(index, obs)
 
     def _final_ba(self, T_cw: np.ndarray, placed: np.ndarray) -> set:
-        """Refines ``T_cw`` (rows of ``self._frames``) in place by the final BA over the
+        """Refines ``T_cw`` (one row per frame index) in place by the final BA over the
         history (``final_ba``); not with loop closure, whose corrections join frames that
         no track links. Returns the indices of the refined frames."""
         if self._history is None or self._closer is not None or len(self._history) < 3:
             return set()
-        row = {f.index: i for i, f in enumerate(self._frames)}
-        poses = {f.index: T_cw[row[f.index]] for f, p in zip(self._frames, placed) if p}
+        poses = {int(i): T_cw[i] for i in np.nonzero(placed)[0]}
         res = refine_poses(self._history, poses, self.K, self.config.final_ba)
         for index, T in res.T_cw.items():
-            T_cw[row[index]] = T
+            T_cw[index] = T
         self._stats["final_ba"] = res.summary()
         return set(res.T_cw)
 

@@ -96,22 +96,29 @@ def project(T_cw: np.ndarray, X: np.ndarray, K: np.ndarray):
     return uv, z
 
 
+def dlt_points(b1: np.ndarray, b2: np.ndarray, P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of N pairs of normalised rays ``b1``, ``b2`` (N, 3) seen by the
+    world-to-camera ``[R | t]`` rows ``P1``, ``P2``: (3, 4) shared by all pairs or (N, 3, 4)
+    per pair. DLT with row-normalised equations, the null vector by SVD; NaN/inf where the
+    point is at infinity."""
+    P1 = np.broadcast_to(P1, (len(b1), 3, 4))
+    P2 = np.broadcast_to(P2, (len(b2), 3, 4))
+    A = np.stack([b1[:, 0, None] * P1[:, 2] - P1[:, 0], b1[:, 1, None] * P1[:, 2] - P1[:, 1],
+                  b2[:, 0, None] * P2[:, 2] - P2[:, 0], b2[:, 1, None] * P2[:, 2] - P2[:, 1]],
+                 1)
+    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-300
+    Xh = np.linalg.svd(A)[2][:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return Xh[:, :3] / Xh[:, 3:4]
+
+
 def triangulate_linear(uv1: np.ndarray, uv2: np.ndarray, T1_cw: np.ndarray,
                        T2_cw: np.ndarray, K: np.ndarray):
     """Linear (DLT, normalised coordinates) triangulation of N pairs, vectorised.
 
     Returns world points (N, 3), depths in both views, the parallax angle (degrees) and
     the larger reprojection error (pixels)."""
-    b1, b2 = bearings(uv1, K), bearings(uv2, K)
-    P1, P2 = T1_cw[:3], T2_cw[:3]
-    A = np.stack([b1[:, 0, None] * P1[2] - P1[0], b1[:, 1, None] * P1[2] - P1[1],
-                  b2[:, 0, None] * P2[2] - P2[0], b2[:, 1, None] * P2[2] - P2[1]], 1)
-    # Row-normalise for conditioning, then the null vector by SVD.
-    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-300
-    _, _, vt = np.linalg.svd(A)
-    Xh = vt[:, -1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = Xh[:, :3] / Xh[:, 3:4]
+    X = dlt_points(bearings(uv1, K), bearings(uv2, K), T1_cw[:3], T2_cw[:3])
     uv1p, z1 = project(T1_cw, X, K)
     uv2p, z2 = project(T2_cw, X, K)
     err = np.maximum(np.linalg.norm(uv1p - uv1, axis=1), np.linalg.norm(uv2p - uv2, axis=1))
