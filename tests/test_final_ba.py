@@ -162,19 +162,26 @@ def test_tracks_with_a_large_appearance_residual_are_left_out():
     assert e_every > 1.5 * e_kept, (e_kept, e_every)
 
 
-def test_frames_not_linked_to_the_latest_and_unplaced_frames_are_left_out():
+def _restarted_history():
+    """Five earlier frames whose tracks never meet the later ones' (a restarted bootstrap)
+    before the scene's 30; the tracker's perturbed poses of the later ones but frame 12
+    (not placed). Returns the scene's poses, the history and those poses."""
     T, X, start = _scene(seed=5)
     per_frame = _observe(T, X, start)
-    # Five earlier frames whose tracks never meet the later ones' (a restarted bootstrap).
     early = [Observations(o.ids + 10_000, o.uv, o.weights, appearance=o.appearance)
              for o in per_frame[:5]]
     hist = TrackHistory(1000)
     for k, o in enumerate(early + per_frame):
         hist.add(k, o)
     init = {k + 5: Tk.copy() for k, Tk in enumerate(_perturbed(T, seed=6).values())}
+    del init[12]
+    return T, hist, init
+
+
+def test_frames_not_linked_to_the_latest_and_unplaced_frames_are_left_out():
+    T, hist, init = _restarted_history()
     for k in range(5):
         init[k] = T[k].copy()
-    del init[12]                                     # a frame the tracker did not place
     res = refine_poses(hist, init, K, FinalBAConfig(frames=1000))
     assert set(res.T_cw) == set(range(5, 5 + len(T))) - {12}, sorted(res.T_cw)
     T_est = [res.T_cw.get(k + 5, T[k]) for k in range(len(T))]
@@ -199,6 +206,60 @@ def test_a_solve_that_turns_a_frame_far_from_the_tracker_is_refused():
     assert res.T_cw == {} and res.status.startswith("refused"), res.summary()
 
 
+def _sim3_centre_error(T_true, T_est):
+    """RMS camera-centre error after a similarity alignment of the estimate's centres."""
+    P = np.array([-Tk[:3, :3].T @ Tk[:3, 3] for Tk in T_true])
+    Q = np.array([-T_est[k][:3, :3].T @ T_est[k][:3, 3] for k in range(len(T_true))])
+    mp, mq = P.mean(0), Q.mean(0)
+    U, S, Vt = np.linalg.svd((P - mp).T @ (Q - mq))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / np.sum((Q - mq) ** 2)
+    return float(np.sqrt(np.mean(np.sum((mp + s * (Q - mq) @ R.T - P) ** 2, axis=1))))
+
+
+def test_global_start_places_the_frames_the_tracker_did_not():
+    """A late bootstrap: the tracker placed frames 12-29 only. From the chained
+    rotation-only fits the solve places frames 0-11 too, in the tracker's gauge."""
+    T, X, start = _scene(seed=9)
+    hist = _history(_observe(T, X, start))
+    init = {k: T[k].copy() for k in range(12, len(T))}
+    plain = refine_poses(hist, init, K, FinalBAConfig(frames=1000))
+    assert set(plain.T_cw) == set(init)
+    res = refine_poses(hist, init, K, FinalBAConfig(frames=1000, global_start=True))
+    assert sorted(res.T_cw) == list(range(len(T))), res.summary()
+    # 0.3 px of noise on a 0.87 m path: the solve's centres within 5 mm of the truth ...
+    assert _sim3_centre_error(T, res.T_cw) < 5e-3
+    # ... and in the tracker's gauge (a similarity onto its centres): no alignment needed.
+    c_true = np.array([-T[k][:3, :3].T @ T[k][:3, 3] for k in range(len(T))])
+    c_est = np.array([-res.T_cw[k][:3, :3].T @ res.T_cw[k][:3, 3] for k in range(len(T))])
+    assert np.sqrt(np.mean(np.sum((c_est - c_true) ** 2, axis=1))) < 1e-2
+    assert _rotation_error_deg(T, res.T_cw) < 0.3   # 0.3 px of noise
+
+
+def test_global_start_recovers_from_a_tracker_start_in_another_minimum():
+    """The tracker's frames turned 12 deg off: from its start the solve is refused (it
+    would turn them back by more than 5 deg); the start from the chained rotation-only
+    fits reaches the truth, at a lower cost."""
+    T, X, start = _scene(seed=7)
+    hist = _history(_observe(T, X, start))
+    init = _perturbed(T, seed=8, rot_deg=12.0, trans=0.0)
+    assert refine_poses(hist, init, K, FinalBAConfig(frames=1000)).T_cw == {}
+    res = refine_poses(hist, init, K, FinalBAConfig(frames=1000, global_start=True))
+    assert res.status.endswith("start)") and len(res.T_cw) == len(T), res.summary()
+    assert _sim3_centre_error(T, res.T_cw) < 5e-3
+    assert _rotation_error_deg(T, res.T_cw) < 0.3   # 0.3 px of noise
+
+
+def test_global_start_leaves_out_frames_not_linked_to_the_latest():
+    """Frames before a restarted bootstrap (no track shared with the later ones) stay
+    out with the global start too; an unplaced frame among the linked ones is placed."""
+    T, hist, init = _restarted_history()
+    res = refine_poses(hist, init, K, FinalBAConfig(frames=1000, global_start=True))
+    assert set(res.T_cw) == set(range(5, 5 + len(T))), sorted(res.T_cw)
+    assert _sim3_centre_error(T, [res.T_cw[k + 5] for k in range(len(T))]) < 5e-3
+
+
 def test_track_history_is_bounded_and_merges_a_frame_added_twice():
     h = TrackHistory(3)
     obs = lambda ids: Observations(np.asarray(ids, np.int64),
@@ -220,7 +281,8 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
 
 @pytest.mark.parametrize("bad", [dict(frames=2), dict(frames=-1), dict(frames=1.5),
                                  dict(appearance_ratio=0.5), dict(iterations=0),
-                                 dict(min_views=1), dict(huber_px=0.0)])
+                                 dict(min_views=1), dict(huber_px=0.0),
+                                 dict(global_start=1)])
 def test_bad_final_ba_config_is_rejected(bad):
     with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
         Config(final_ba=FinalBAConfig(**bad))
@@ -276,3 +338,57 @@ def test_anchored_ba_is_within_1_percent_on_the_fr360_rate_walk_at_640x480():
     gt = seq.ground_truth
     assert res.placed.all()
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
+    assert res.stats.get("top_ups", 0) == 0      # 15-19 px per frame: no top-up
+
+
+def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent():
+    """The generator's rotation-heavy preset (2.2 rad/s yaw, 0.12 m/s), seed 0 at
+    640x480: the tracker bootstraps only at frame 63 (reference 50) and, without the
+    top-up and the global starts, places 40 of 90 frames (14.3 %); with them the final BA
+    places all 90, from its global start, 0.78 % of the path (session 16; README)."""
+    from mambavo.data.synthetic import make_sequence
+    from mambavo.eval import ate
+
+    seq = make_sequence(0, 90, width=640, height=480, motion="rotation", scene="boxes",
+                        noise=1.0)
+    odo = Odometry(camera=seq.camera, preset="anchored_ba")
+    for f in seq:
+        odo.track(f.image, f.timestamp)
+    res = odo.finish()
+    gt = seq.ground_truth
+    assert res.stats["top_ups"] > 0
+    assert res.placed.all() and not res.not_placed
+    assert res.stats["final_ba"]["frames"] == 90
+    assert res.stats["final_ba"]["status"].endswith("(global start)")
+    assert res.stats["final_ba"]["placed_frames"] > 0     # the tracker had left them out
+    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
+
+
+def test_global_starts_run_only_while_the_history_holds_the_bootstrap(monkeypatch):
+    """They guard against a wrong or late bootstrap: a history that began after the
+    map's bootstrap (a long run) is solved from the tracker's start alone."""
+    import mambavo.odometry as odometry_module
+    from mambavo.data.synthetic import make_sequence
+
+    seen = []
+    real = odometry_module.refine_poses
+
+    def spy(history, T_cw, K, cfg):
+        seen.append((next(iter(history.frames()))[0], cfg.global_start))
+        return real(history, T_cw, K, cfg)
+
+    monkeypatch.setattr(odometry_module, "refine_poses", spy)
+    seq = make_sequence(0, 90, width=320, height=240, motion="slow", scene="boxes",
+                        noise=1.0)
+    frames = list(seq)
+    for history in (300, 20):
+        odo = Odometry(camera=seq.camera, preset="anchored_ba",
+                       final_ba__frames=history)
+        for f in frames:
+            odo.track(f.image, f.timestamp)
+        res = odo.finish()
+        assert res.placed.all()
+        reference = res.stats["bootstraps"][-1]["reference"]
+        first, global_starts = seen[-1]
+        assert global_starts == (first <= reference), (history, first, reference)
+    assert [g for _, g in seen] == [True, False]

@@ -212,9 +212,21 @@ class InitConfig:
     #: pair but one, 8 deg, where the candidates were 15-24 deg off; the third-view test
     #: took a candidate 54 deg off on one seed).
     multi_view_decision_deg: float = 15.0
+    #: While waiting for parallax with the image moving more than ``top_up_flow_px`` per
+    #: frame (the last pair's rotation-only fit, median), a frame that keeps fewer tracks
+    #: than ``top_up_tracks`` detects new features (0: never). Otherwise only the
+    #: reference's tracks are followed, and on fast turns they leave the view within a few
+    #: frames: consecutive frames then share as few as 11 tracks (synthetic 2.2 rad/s
+    #: preset, 640x480: 17-50 px per frame), too few for the final BA to link them
+    #: (``final_ba.global_start``). Slower (fr1/360-rate turns at 640x480 reach 15-20
+    #: px) it does nothing: the bootstrap's outcomes there are sensitive to any change of
+    #: the tracked set.
+    top_up_tracks: int = 0
+    top_up_flow_px: float = 25.0
 
     def validate(self) -> None:
-        _integers(self, "min_triangulated", "max_frames", "min_tracks")
+        _integers(self, "min_triangulated", "max_frames", "min_tracks", "top_up_tracks")
+        _non_negative(self, "top_up_tracks", "top_up_flow_px")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
         _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",
@@ -371,9 +383,20 @@ class FinalBAConfig:
     appearance_ratio: float = 2.0
     #: Tracks seen in fewer frames are left out.
     min_views: int = 3
+    #: Also solve from a global start (``mambavo.global_start``: averaged rotations, then
+    #: the centres they make linear) and keep the lower cost; the frames the tracker did
+    #: not place (a late bootstrap) join the problem and are placed by it. Only while the
+    #: history holds the map's bootstrap (``Odometry``): that is what it guards against.
+    global_start: bool = False
+    #: Further Levenberg-Marquardt iterations for the lowest-cost solve when it stopped
+    #: at ``iterations`` (0: none).
+    final_iterations: int = 0
 
     def validate(self) -> None:
-        _integers(self, "frames", "iterations", "min_views")
+        _integers(self, "frames", "iterations", "min_views", "final_iterations")
+        _non_negative(self, "final_iterations")
+        _check(isinstance(self.global_start, bool), "final_ba.global_start",
+               "a bool", self.global_start)
         _non_negative(self, "frames", "appearance_ratio")
         _positive(self, "iterations", "huber_px")
         _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
@@ -554,7 +577,9 @@ def _anchored_ba() -> Config:
     640x480, mixed at 320x240 (README, accuracy)."""
     cfg = _anchored()
     # 300: 3.5 s in finish() and 6 MiB of history (640x480); 1,000 frames took 80 s.
-    cfg.final_ba = FinalBAConfig(frames=300)
+    cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250)
+    # Fast turns while initialising: keep consecutive frames linked for the final BA.
+    cfg.init.top_up_tracks = 600
     return cfg
 
 

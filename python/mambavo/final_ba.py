@@ -19,6 +19,12 @@ fits instead of averaging out.
 The history keeps the ``frames`` latest frames (bounded memory); the first of them keeps
 its pose (the gauge), and the scale is set back to the tracker's so that the refined frames
 join the rest of the trajectory.
+
+With ``global_start`` the frames the tracker could not place (a late bootstrap) join the
+problem, and it is solved a second time from a start that needs no tracker
+(:mod:`mambavo.global_start`: averaged rotations, then the linear known-rotation centres):
+on fast turns the tracker's bootstrap can be wrong and its start then ends in a minimum
+twice the true one's cost. The better fit on the edges both solves keep wins.
 """
 
 from __future__ import annotations
@@ -32,7 +38,9 @@ import numpy as np
 from .config import FinalBAConfig
 from .frontends.base import Observations
 from .solvers import bundle_adjust
-from .vo_geometry import bearings, dlt_points, from_pose7, to_pose7
+from .global_start import average_rotations, essential_rotations, known_rotation_centres
+from .vo_geometry import (bearings, dlt_points, from_pose7, robust_rotation_only_fit,
+                          to_pose7)
 
 __all__ = ["TrackHistory", "FinalBAResult", "refine_poses"]
 
@@ -166,23 +174,25 @@ def _rotation_change_deg(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
-                 cfg: FinalBAConfig) -> FinalBAResult:
-    """Refines the poses ``T_cw`` (by frame index; frames of ``history`` without one are
-    left out) by one bundle adjustment over the history's tracks.
+def _chain_rotations(rows, K, min_common: int) -> Optional[np.ndarray]:
+    """(F, 3, 3) rotations ``R_k`` with ``R_cw,k = R_k R_cw,0``: the chained robust
+    rotation-only fits of consecutive rows' common tracks; ``None`` where two consecutive
+    rows share fewer than ``min_common`` tracks."""
+    R = [np.eye(3)]
+    for (_, ids_a, uv_a, _), (_, ids_b, uv_b, _) in zip(rows[:-1], rows[1:]):
+        _, a, b = np.intersect1d(ids_a, ids_b, return_indices=True)
+        if len(a) < max(min_common, 3):
+            return None
+        Rk, _ = robust_rotation_only_fit(uv_a[a].astype(np.float64),
+                                         uv_b[b].astype(np.float64), K, min_common)
+        R.append(Rk @ R[-1])
+    return np.array(R)
 
-    Points are anchored inverse depths in the first frame that sees them (as in the
-    window BA), started from the DLT of their first and last views with the tracker's
-    poses (the median depth where that fails). The first frame is held fixed; the scale
-    about it is then set back to the tracker's (least squares over the camera centres'
-    offsets from the first). Returns an empty result (the tracker's poses stand) when the
-    problem is too small, the solve fails, or a frame would turn by more than 5 degrees."""
-    K = np.asarray(K, np.float64)
-    out = FinalBAResult(status="too_few_frames")
-    rows = [(i, ids, uv, app) for i, ids, uv, app in history.frames()
-            if i in T_cw and np.all(np.isfinite(T_cw[i])) and len(ids)]
-    if len(rows) < 3:
-        return out
+
+def _edges(rows, cfg: FinalBAConfig, out: FinalBAResult):
+    """The problem's edges ``(rows, frame, track, pix)`` after the appearance, view-count,
+    points-per-frame and linkage filters (``rows`` renumbered), or ``None`` (``out.status``
+    says why)."""
     frame = np.concatenate([np.full(len(r[1]), k, np.int64) for k, r in enumerate(rows)])
     track = np.concatenate([r[1] for r in rows])
     pix = np.concatenate([r[2] for r in rows]).astype(np.float64)
@@ -199,7 +209,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     frame, track, pix = frame[keep], track[keep], pix[keep]
     if len(track) == 0:
         out.status = "too_few_points"
-        return out
+        return None
     # Frames with too few points to hold a pose are left out, then those not linked to
     # the latest frame; rows and tracks are renumbered.
     used = np.bincount(frame, minlength=len(rows)) >= _MIN_POINTS_PER_FRAME
@@ -216,9 +226,143 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     kept_rows = np.unique(frame)
     if len(kept_rows) < 3:
         out.status = "too_few_frames"
+        return None
+    return [rows[k] for k in kept_rows], np.searchsorted(kept_rows, frame), track, pix
+
+
+def _centres(T: np.ndarray) -> np.ndarray:
+    return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
+
+
+def _with_centres(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = -np.einsum("nij,nj->ni", R, c)
+    return T
+
+
+def _tracker_start(rows, T_cw: Dict[int, np.ndarray], R_chain: Optional[np.ndarray]
+                   ) -> Optional[np.ndarray]:
+    """The tracker's poses of ``rows``; a row without one takes the nearest placed row's
+    centre, turned from it by the chained rotations. ``None``: no row is placed, or one is
+    not and there is no chain."""
+    placed = np.array([r[0] in T_cw for r in rows])
+    if not placed.any() or (not placed.all() and R_chain is None):
+        return None
+    T = np.zeros((len(rows), 4, 4))
+    idx = np.nonzero(placed)[0]
+    for k, r in enumerate(rows):
+        if placed[k]:
+            T[k] = T_cw[r[0]]
+            continue
+        j = int(idx[np.argmin(np.abs(idx - k))])
+        Tj = T_cw[rows[j][0]]
+        R = R_chain[k] @ R_chain[j].T @ Tj[:3, :3]
+        T[k] = _with_centres(R[None], _centres(Tj[None]))[0]
+    return T
+
+
+def _gauge_to_tracker(T1: np.ndarray, rows, T_cw: Dict[int, np.ndarray],
+                      first_fixed: bool) -> Optional[np.ndarray]:
+    """``T1`` with its scale (and, when the first row was not held at the tracker's pose,
+    its whole similarity) set to the tracker's over the rows it placed; ``None`` when that
+    fails. With fewer than three placed rows the solve's own gauge stands."""
+    placed = np.array([r[0] in T_cw for r in rows])
+    c1 = _centres(T1)
+    if first_fixed:
+        # Scale about the first (fixed) camera centre back to the tracker's.
+        c0 = _centres(np.array([T_cw[rows[k][0]] for k in np.nonzero(placed)[0]]))
+        d0, d1 = c0 - c0[0], c1[placed] - c1[0]
+        den = float(np.sum(d1 * d1))
+        s = float(np.sum(d0 * d1)) / den if den > 1e-18 else 1.0
+        if not (np.isfinite(s) and s > 0):
+            return None
+        return _with_centres(T1[:, :3, :3], c1[0] + s * (c1 - c1[0]))
+    if placed.sum() < 3:
+        return T1
+    T_tr = np.array([T_cw[rows[k][0]] for k in np.nonzero(placed)[0]])
+    # The rotation from the frames' orientations (the chordal mean of R_wc,tracker
+    # R_cw,solve): the centres alone leave it free about a straight path.
+    M = np.einsum("nji,njk->ik", T_tr[:, :3, :3], T1[placed, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    Rs = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt  # tracker <- solve
+    P, Q = _centres(T_tr), c1[placed]
+    mp, mq = P.mean(0), Q.mean(0)
+    den = float(np.sum((Q - mq) ** 2))
+    s = float(np.sum((P - mp) * ((Q - mq) @ Rs.T))) / den if den > 1e-18 else 0.0
+    if not (np.isfinite(s) and s > 0):
+        return None
+    c = s * (c1 - mq) @ Rs.T + mp
+    return _with_centres(np.einsum("nij,kj->nik", T1[:, :3, :3], Rs), c)
+
+
+def _linear_start(rows, frame: np.ndarray, point: np.ndarray, pix: np.ndarray, K,
+                  R_chain: np.ndarray, base: np.ndarray, host: np.ndarray):
+    """``(T_cw, inverse depths)`` from averaged rotations (the chain and the essential
+    matrices of frames 5-15 apart) and the centres and points they make linear
+    (:mod:`mambavo.global_start`), in the gauge of ``base`` (the first frame's start);
+    ``None`` where that fails."""
+    pairs = essential_rotations([r[1] for r in rows], [r[2] for r in rows], K)
+    R = np.einsum("nij,jk->nik", average_rotations(R_chain, pairs), base[:3, :3])
+    b = bearings(pix, K)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    cx = known_rotation_centres(R, frame, point, b)
+    if cx is None:
+        return None
+    c, X = cx
+    c = c + _centres(base[None])[0]
+    X = X + _centres(base[None])[0]
+    z = np.einsum("pj,pj->p", R[host, 2], X - c[host])
+    good = np.isfinite(z) & (z > 0)
+    if good.sum() < 10:
+        return None
+    med = float(np.median(z[good]))
+    z = np.where(good & (z > med / 20) & (z < 20 * med), z, med)
+    return _with_centres(R, c), 1.0 / z
+
+
+def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
+                 cfg: FinalBAConfig) -> FinalBAResult:
+    """Refines the poses ``T_cw`` (by frame index) by one bundle adjustment over the
+    history's tracks.
+
+    Points are anchored inverse depths in the first frame that sees them (as in the
+    window BA), started from the DLT of their first and last views with the tracker's
+    poses (the median depth where that fails). The first frame is held fixed; the scale
+    about it is then set back to the tracker's (least squares over the camera centres'
+    offsets from the first).
+
+    With ``cfg.global_start`` the frames of the history that the tracker did not place
+    join the problem (turned from the nearest placed frame by the chained rotation-only
+    fits), and the same problem is also solved from a global start: averaged rotations
+    and the centres and points they make linear (:mod:`mambavo.global_start`). The one
+    with the lower cost on the edges both keep (the solver masks those of points behind a
+    camera) wins, and goes on for ``cfg.final_iterations`` when it stopped at
+    ``cfg.iterations``. The global solve's gauge is set to the tracker's: the first frame
+    held at its pose and the scale set back, or (the first frame not placed by the
+    tracker) a similarity onto the placed frames.
+
+    Returns an empty result (the tracker's poses stand) when the problem is too small,
+    the solve fails, or (from the tracker's start) a frame would turn by more than 5
+    degrees."""
+    K = np.asarray(K, np.float64)
+    out = FinalBAResult(status="too_few_frames")
+    placed_ok = {i: T for i, T in T_cw.items() if np.all(np.isfinite(T))}
+    rows = [(i, ids, uv, app) for i, ids, uv, app in history.frames()
+            if len(ids) and (cfg.global_start or i in placed_ok)]
+    if len(rows) < 3:
         return out
-    frame = np.searchsorted(kept_rows, frame)
-    rows = [rows[k] for k in kept_rows]
+    R_chain = None
+    problem = _edges(rows, cfg, out)
+    if problem is not None and cfg.global_start:
+        R_chain = _chain_rotations(problem[0], K, _MIN_POINTS_PER_FRAME)
+        if R_chain is None and not all(r[0] in placed_ok for r in problem[0]):
+            # No chain to start the unplaced frames from: the tracker's frames only.
+            rows = [r for r in rows if r[0] in placed_ok]
+            problem = _edges(rows, cfg, out) if len(rows) >= 3 else None
+    if problem is None:
+        return out
+    rows, frame, track, pix = problem
     # Host: the first frame that sees the point (edges are in frame order).
     _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
     # The last view: the first occurrence in the reversed edges (same sorted track order).
@@ -227,42 +371,92 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     if n_points < 10:
         out.status = "too_few_points"
         return out
-    T0 = np.array([T_cw[r[0]] for r in rows])
     host = frame[first_edge]
-    depth = _host_depth(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
-                         T0[host], T0[frame[last_edge]])
-    med = np.nanmedian(depth) if np.any(np.isfinite(depth)) else 1.0
-    # Little parallax triangulates poorly: such points start at the median depth.
-    bad = ~np.isfinite(depth) | (depth > 20 * med) | (depth < med / 20)
-    depth[bad] = med
-    res = bundle_adjust(np.array([to_pose7(T) for T in T0]), K, point.astype(np.int64),
-                        frame, pix, n_fixed=1, huber=float(cfg.huber_px),
-                        inverse_depth=1.0 / depth, point_hosts=host.astype(np.int64),
-                        host_pixels=pix[first_edge], max_iterations=int(cfg.iterations))
     out.frames, out.points, out.edges = len(rows), n_points, len(track)
-    out.initial_cost, out.final_cost = float(res.initial_cost), float(res.final_cost)
+
+    def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations):
+        return bundle_adjust(np.array([to_pose7(T) for T in T_start]), K,
+                             point.astype(np.int64), frame, pix, n_fixed=1,
+                             huber=float(cfg.huber_px), inverse_depth=inv_depth,
+                             point_hosts=host.astype(np.int64),
+                             host_pixels=pix[first_edge], max_iterations=int(iterations))
+
+    T0 = _tracker_start(rows, placed_ok, R_chain)
+    solves = []          # (result, start poses, which start)
+    if T0 is not None:
+        depth = _host_depth(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
+                            T0[host], T0[frame[last_edge]])
+        med = np.nanmedian(depth) if np.any(np.isfinite(depth)) else 1.0
+        # Little parallax triangulates poorly: such points start at the median depth.
+        bad = ~np.isfinite(depth) | (depth > 20 * med) | (depth < med / 20)
+        depth[bad] = med
+        solves.append((solve(T0, 1.0 / depth), T0, "tracker"))
+    if R_chain is not None:
+        first = rows[0][0]
+        base = placed_ok[first] if first in placed_ok else np.eye(4)
+        lin = _linear_start(rows, frame, point, pix, K, R_chain, base, host)
+        if lin is not None:
+            solves.append((solve(*lin), lin[0], "global"))
+    k2 = float(cfg.huber_px) ** 2
+
+    def edge_costs(r) -> np.ndarray:
+        """0.5 rho(|r|^2) per edge (Huber, as the solver's cost)."""
+        sq = np.sum(np.asarray(r.residuals, np.float64) ** 2, axis=1)
+        return 0.5 * np.where(sq <= k2, sq, 2.0 * np.sqrt(k2 * sq) - k2)
+
+    def better(a, b) -> bool:
+        """Whether solve ``a`` fits better than ``b`` on the edges both keep, without
+        masking more than 1 % of the edges beyond ``b``'s. The solver leaves out the edges
+        of points behind a camera, on little parallax thousands of them (13 % on the 2.2
+        rad/s preset), so neither the totals nor a fixed price per left-out edge compare
+        fairly; and a solve that drops many more of them can fit the rest a little better
+        (synthetic fr1/360-rate seed 2 at 320x240: 8 % more masked, 0.4 % lower, 25 % of
+        the path off)."""
+        a_on, b_on = np.asarray(a.active, bool), np.asarray(b.active, bool)
+        if np.sum(~a_on) > np.sum(~b_on) + 0.01 * len(track):
+            return False
+        both = a_on & b_on
+        return float(np.sum(edge_costs(a)[both])) < float(np.sum(edge_costs(b)[both]))
+
+    def why_not(r, T_start: np.ndarray, start: str) -> Optional[str]:
+        """Why a solve is no candidate (None: it is one)."""
+        if not np.isfinite(r.final_cost) or str(r.status) in ("degenerate", "no_progress"):
+            return str(r.status)
+        if np.sum(r.active) < _MIN_ACTIVE * len(track):
+            return f"{np.mean(r.active):.2f} active"
+        T = from_pose7(np.asarray(r.poses_cw))
+        if not np.all(np.isfinite(T)):
+            return "not finite"
+        if start == "tracker" and not r.final_cost <= r.initial_cost:
+            return "cost rose"
+        if start == "tracker" and \
+                np.max(_rotation_change_deg(T, T_start)) > _MAX_ROTATION_CHANGE_DEG:
+            return "turned"
+        return None
+
+    reasons = [why_not(*s) for s in solves]
+    candidates = [s for s, why in zip(solves, reasons) if why is None]
+    if not candidates:
+        out.status = f"refused ({', '.join(sorted(set(reasons)))})"
+        return out
+    res, T_start, start = candidates[0]
+    for cand in candidates[1:]:
+        if better(cand[0], res):
+            res, T_start, start = cand
+    res_initial = float(res.initial_cost)
+    if cfg.final_iterations > 0 and str(res.status) == "max_iterations":
+        # The winner goes on from where it stopped (its poses and inverse depths).
+        more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
+                     cfg.final_iterations)
+        if why_not(more, T_start, start) is None and not better(res, more):
+            res = more
+    out.initial_cost, out.final_cost = float(res_initial), float(res.final_cost)
     out.iterations = int(res.iterations)
-    out.status = str(res.status)
-    if not (np.isfinite(res.final_cost) and res.final_cost <= res.initial_cost) or \
-            out.status in ("degenerate", "no_progress") or \
-            np.sum(res.active) < _MIN_ACTIVE * len(track):
-        out.status = f"refused ({out.status}, {np.mean(res.active):.2f} active)"
-        return out
+    out.status = str(res.status) if start == "tracker" else f"{res.status} ({start} start)"
     T1 = from_pose7(np.asarray(res.poses_cw))
-    if not np.all(np.isfinite(T1)) or \
-            np.max(_rotation_change_deg(T1, T0)) > _MAX_ROTATION_CHANGE_DEG:
-        out.status = "refused (turned)"
-        return out
-    # Scale about the first (fixed) camera centre back to the tracker's.
-    c0 = -np.einsum("nji,nj->ni", T0[:, :3, :3], T0[:, :3, 3])
-    c1 = -np.einsum("nji,nj->ni", T1[:, :3, :3], T1[:, :3, 3])
-    d0, d1 = c0 - c0[0], c1 - c1[0]
-    den = float(np.sum(d1 * d1))
-    s = float(np.sum(d0 * d1)) / den if den > 1e-18 else 1.0
-    if not (np.isfinite(s) and s > 0):
+    T1 = _gauge_to_tracker(T1, rows, placed_ok, first_fixed=rows[0][0] in placed_ok)
+    if T1 is None:
         out.status = "refused (scale)"
         return out
-    c = c1[0] + s * d1
-    T1[:, :3, 3] = -np.einsum("nij,nj->ni", T1[:, :3, :3], c)
     out.T_cw = {r[0]: T1[k] for k, r in enumerate(rows)}
     return out

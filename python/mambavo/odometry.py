@@ -215,12 +215,17 @@ class Odometry:
         # start before there is a pose to predict from; init.hint_flow_px).
         self._init_last: Optional[Observations] = None
         self._init_H: Optional[np.ndarray] = None
+        self._init_flow = 0.0   # median image motion of the last pair while initialising
         # Frames that waited before the bootstrap's reference, with the keyframe they will
         # be placed relative to: placed once the window has refined the map around them.
         self._waiting_before: Optional[Tuple[List[_Frame], int]] = None
         self._lost_count = 0
         self._ba_failures = 0
         self._recovering = False
+        # How the current map started: "two-view" (with the reference frame's index in
+        # _bootstrap_reference), "depth", or None while there is none.
+        self._map_start: Optional[str] = None
+        self._bootstrap_reference: Optional[int] = None
         self._anchor: Optional[np.ndarray] = None     # T_cw the next map starts from
         self._anchor_speed: Optional[float] = None    # per-frame motion before the loss
         self._last_placed: List[Tuple[int, np.ndarray]] = []  # (index, T_cw), newest last
@@ -566,6 +571,12 @@ class Odometry:
                 placed[i] = True
         placed &= np.all(np.isfinite(T_cw.reshape(n, -1)), axis=1)
         refined = self._final_ba(T_cw, placed)
+        # With final_ba.global_start the final BA also places frames the tracker
+        # could not (those that waited for a bootstrap); stats say how many.
+        if refined:
+            newly = sorted(set(refined) - set(np.nonzero(placed)[0].tolist()))
+            self._stats["final_ba"]["placed_frames"] = len(newly)
+            placed[newly] = True
         T_wc = np.zeros_like(T_cw)
         if placed.any():
             T_wc[placed] = invert(T_cw[placed])
@@ -621,11 +632,27 @@ class Odometry:
         if self._history is None or self._closer is not None or len(self._history) < 3:
             return set()
         poses = {int(i): T_cw[i] for i in np.nonzero(placed)[0]}
-        res = refine_poses(self._history, poses, self.K, self.config.final_ba)
+        cfg = self.config.final_ba
+        if cfg.global_start and not self._history_reaches_the_bootstrap():
+            # The global starts guard against a wrong or late bootstrap; a history that
+            # began after it (a long run) does not need their cost (tens of seconds for
+            # 300 frames).
+            cfg = replace(cfg, global_start=False)
+        res = refine_poses(self._history, poses, self.K, cfg)
         for index, T in res.T_cw.items():
             T_cw[index] = T
         self._stats["final_ba"] = res.summary()
         return set(res.T_cw)
+
+    def _history_reaches_the_bootstrap(self) -> bool:
+        """Whether the final BA's history holds the frames of the current map's two-view
+        bootstrap, or there is no map (nothing placed: the history alone can place it)."""
+        if self._map_start is None:
+            return True
+        if self._map_start != "two-view":
+            return False
+        first = next(iter(self._history.frames()), None)
+        return first is not None and first[0] <= self._bootstrap_reference
 
     @staticmethod
     def _relative_pose(rec: _Frame, hist) -> np.ndarray:
@@ -748,6 +775,7 @@ class Odometry:
             self._refiner.reset()
         self._matcher_T = None
         self._init_ref = None
+        self._map_start, self._bootstrap_reference = None, None
         self._state = INITIALISING
         self._recovering = True
         self._lost_count = 0
@@ -787,6 +815,7 @@ class Odometry:
                                          self.config.mapping.max_depth)
             rec.kind = "keyframe"
             self._stats["keyframes"] += 1
+            self._map_start, self._bootstrap_reference = "depth", None
             self._state = TRACKING
             status = RECOVERED if self._recovering else TRACKING
             self._recovering = False
@@ -820,6 +849,7 @@ class Odometry:
         without the tracks the first leaves more than 3 px off, or 3x the median); kept as
         the next frame's hint when its median image motion exceeds ``init.hint_flow_px``."""
         last, self._init_last, self._init_H = self._init_last, obs, None
+        self._init_flow = 0.0
         if last is None:
             return
         k = _index_of(last.ids, obs.ids)
@@ -833,8 +863,10 @@ class Odometry:
             return
         H = rotation_homography(R, self.K)
         flow = np.linalg.norm(apply_homography(H, uv1) - uv1, axis=1)
-        if np.all(np.isfinite(H)) and float(np.median(flow)) > self.config.init.hint_flow_px:
-            self._init_H = H
+        if np.all(np.isfinite(H)):
+            self._init_flow = float(np.median(flow))
+            if self._init_flow > self.config.init.hint_flow_px:
+                self._init_H = H
 
     def _initialise(self, rec: _Frame, gray, colour, dmap) -> TrackResult:
         ic = self.config.init
@@ -888,6 +920,11 @@ class Odometry:
             self.matcher.accept(keep)
             rec.kind = "pending"
             rec.obs = obs.subset(keep)
+            if self._init_flow > ic.top_up_flow_px and int(keep.sum()) < ic.top_up_tracks:
+                # The image moves fast: the reference's tracks leave the view within a
+                # few frames, so new ones keep consecutive frames linked for the final BA.
+                rec.obs = Observations.concat(rec.obs, self.matcher.make_keyframe())
+                self._count("top_ups")
             self._remember(rec.index, rec.obs)
             ref["pending"].append(rec)
             return self._result(rec, self._predict(rec.index), False, INITIALISING, 0, False,
@@ -1136,6 +1173,7 @@ class Odometry:
             reference=int(ref_rec.index), frame=int(rec.index),
             parallax_deg=float(tv.parallax_deg), pose_21=to_pose7(tv.T_21).tolist()))
         self._state = TRACKING
+        self._map_start, self._bootstrap_reference = "two-view", int(ref_rec.index)
         status = RECOVERED if self._recovering else TRACKING
         self._recovering = False
         self._anchor = None
