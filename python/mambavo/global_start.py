@@ -130,7 +130,7 @@ def average_rotations(R_chain: np.ndarray,
 
 
 def known_rotation_centres(R_cw: np.ndarray, frame: np.ndarray, point: np.ndarray,
-                           bearing: np.ndarray, *, chunk: int = 200_000
+                           bearing: np.ndarray, *, chunk: int = 4_000_000
                            ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
     """Camera centres (F, 3) and points (P, 3) from the rotations ``R_cw`` and the edges
     (``frame``, ``point``, unit camera ``bearing`` (E, 3)): the least squares of
@@ -156,21 +156,33 @@ def known_rotation_centres(R_cw: np.ndarray, frame: np.ndarray, point: np.ndarra
     Minv = np.full((P, 3, 3), np.nan)
     Minv[informative] = np.linalg.inv(M[informative])
     frame, point, Q, bw = frame[edge_ok], point[edge_ok], Q[edge_ok], bw[edge_ok]
-    L = np.zeros((F, F, 3, 3))
-    np.add.at(L, (frame, frame), Q)
+    # L = sum_j [blockdiag_i(Q_ij) - U_j M_j^-1 U_j^T], U_j the (3F, 3) column of point
+    # j's blocks Q_ij. With M_j^-1 = S_j S_j^T the second term is W W^T, W = [U_j S_j]_j,
+    # formed densely over chunks of points (BLAS; a loop over each point's pairs of views
+    # took 21 s for 300 frames with tracks 60 views long).
+    D = np.zeros((F, 3, 3))
+    np.add.at(D, frame, Q)
+    L = np.zeros((3 * F, 3 * F))
+    for i in range(F):
+        L[3 * i:3 * i + 3, 3 * i:3 * i + 3] = D[i]
+    S = np.zeros((P, 3, 3))
+    S[informative] = np.linalg.cholesky(Minv[informative])
+    G = Q @ S[point]                                               # (E, 3, 3)
     order = np.argsort(point, kind="stable")
-    starts = np.r_[0, np.nonzero(np.diff(point[order]))[0] + 1]
-    counts = np.diff(np.r_[starts, len(order)])
-    for k in np.unique(counts):
-        sel = starts[counts == k]
-        per = max(1, chunk // (int(k) * int(k)))
-        for s in range(0, len(sel), per):
-            e = order[sel[s:s + per, None] + np.arange(k)[None]]  # (n, k) edges of a point
-            ea = np.repeat(e, k, axis=1).ravel()
-            eb = np.tile(e, (1, k)).ravel()
-            blk = np.einsum("nij,njk,nkl->nil", Q[ea], Minv[point[ea]], Q[eb])
-            np.add.at(L, (frame[ea], frame[eb]), -blk)
-    L = L.transpose(0, 2, 1, 3).reshape(3 * F, 3 * F)[3:, 3:]
+    pts = np.unique(point)
+    per = max(1, chunk // (9 * F))
+    r3 = np.arange(3)
+    for c0 in range(0, len(pts), per):
+        lo, hi = pts[c0], pts[min(c0 + per, len(pts)) - 1]
+        sel = order[np.searchsorted(point[order], lo):np.searchsorted(point[order], hi,
+                                                                       side="right")]
+        col = np.searchsorted(pts[c0:c0 + per], point[sel])
+        W = np.zeros((3 * F, 3 * (min(c0 + per, len(pts)) - c0)))
+        rows = (3 * frame[sel])[:, None, None] + r3[None, :, None]
+        cols = (3 * col)[:, None, None] + r3[None, None, :]
+        W[np.broadcast_to(rows, G[sel].shape), np.broadcast_to(cols, G[sel].shape)] = G[sel]
+        L -= W @ W.T
+    L = L[3:, 3:]
     if not np.all(np.isfinite(L)):
         return None
     _, vecs = np.linalg.eigh(0.5 * (L + L.T))
