@@ -230,6 +230,15 @@ def _edges(rows, cfg: FinalBAConfig, out: FinalBAResult):
     return [rows[k] for k in kept_rows], np.searchsorted(kept_rows, frame), track, pix
 
 
+def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
+    """Starting inverse depths from depths ``z`` (NaN or <= 0 where not triangulated):
+    little parallax triangulates poorly, so depths missing or more than 20x off the
+    median start at the median."""
+    good = np.isfinite(z) & (z > 0)
+    med = float(np.median(z[good])) if good.any() else 1.0
+    return 1.0 / np.where(good & (z > med / 20) & (z < 20 * med), z, med)
+
+
 def _centres(T: np.ndarray) -> np.ndarray:
     return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
 
@@ -313,12 +322,9 @@ def _linear_start(rows, frame: np.ndarray, point: np.ndarray, pix: np.ndarray, K
     c = c + _centres(base[None])[0]
     X = X + _centres(base[None])[0]
     z = np.einsum("pj,pj->p", R[host, 2], X - c[host])
-    good = np.isfinite(z) & (z > 0)
-    if good.sum() < 10:
+    if np.sum(np.isfinite(z) & (z > 0)) < 10:
         return None
-    med = float(np.median(z[good]))
-    z = np.where(good & (z > med / 20) & (z < 20 * med), z, med)
-    return _with_centres(R, c), 1.0 / z
+    return _with_centres(R, c), _start_inverse_depths(z)
 
 
 def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
@@ -386,11 +392,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     if T0 is not None:
         depth = _host_depth(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
                             T0[host], T0[frame[last_edge]])
-        med = np.nanmedian(depth) if np.any(np.isfinite(depth)) else 1.0
-        # Little parallax triangulates poorly: such points start at the median depth.
-        bad = ~np.isfinite(depth) | (depth > 20 * med) | (depth < med / 20)
-        depth[bad] = med
-        solves.append((solve(T0, 1.0 / depth), T0, "tracker"))
+        solves.append((solve(T0, _start_inverse_depths(depth)), T0, "tracker"))
     if R_chain is not None:
         first = rows[0][0]
         base = placed_ok[first] if first in placed_ok else np.eye(4)

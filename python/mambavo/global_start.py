@@ -165,31 +165,32 @@ def known_rotation_centres(R_cw: np.ndarray, frame: np.ndarray, point: np.ndarra
     L = np.zeros((3 * F, 3 * F))
     for i in range(F):
         L[3 * i:3 * i + 3, 3 * i:3 * i + 3] = D[i]
-    S = np.zeros((P, 3, 3))
-    S[informative] = np.linalg.cholesky(Minv[informative])
-    G = Q @ S[point]                                               # (E, 3, 3)
+    chol = np.zeros((P, 3, 3))
+    chol[informative] = np.linalg.cholesky(Minv[informative])
+    G = Q @ chol[point]                                            # (E, 3, 3)
     order = np.argsort(point, kind="stable")
     pts = np.unique(point)
+    bounds = np.searchsorted(point[order], pts)                    # each point's first edge
     per = max(1, chunk // (9 * F))
     r3 = np.arange(3)
     for c0 in range(0, len(pts), per):
-        lo, hi = pts[c0], pts[min(c0 + per, len(pts)) - 1]
-        sel = order[np.searchsorted(point[order], lo):np.searchsorted(point[order], hi,
-                                                                       side="right")]
-        col = np.searchsorted(pts[c0:c0 + per], point[sel])
-        W = np.zeros((3 * F, 3 * (min(c0 + per, len(pts)) - c0)))
-        rows = (3 * frame[sel])[:, None, None] + r3[None, :, None]
-        cols = (3 * col)[:, None, None] + r3[None, None, :]
-        W[np.broadcast_to(rows, G[sel].shape), np.broadcast_to(cols, G[sel].shape)] = G[sel]
+        c1 = min(c0 + per, len(pts))
+        sel = order[bounds[c0]:(bounds[c1] if c1 < len(pts) else len(order))]
+        col = np.searchsorted(pts[c0:c1], point[sel])
+        rows = np.broadcast_to((3 * frame[sel])[:, None, None] + r3[None, :, None],
+                               G[sel].shape)
+        cols = np.broadcast_to((3 * col)[:, None, None] + r3[None, None, :], G[sel].shape)
+        W = np.zeros((3 * F, 3 * (c1 - c0)))
+        W[rows, cols] = G[sel]
         L -= W @ W.T
     L = L[3:, 3:]
     if not np.all(np.isfinite(L)):
         return None
     _, vecs = np.linalg.eigh(0.5 * (L + L.T))
     c = np.vstack([np.zeros(3), vecs[:, 0].reshape(F - 1, 3)])
-    S = np.zeros((P, 3))
-    np.add.at(S, point, np.einsum("nij,nj->ni", Q, c[frame]))
-    X = np.einsum("pij,pj->pi", Minv, S)
+    rhs = np.zeros((P, 3))
+    np.add.at(rhs, point, np.einsum("nij,nj->ni", Q, c[frame]))
+    X = np.einsum("pij,pj->pi", Minv, rhs)
     ahead = np.einsum("ni,ni->n", X[point] - c[frame], bw)
     if np.sum(ahead > 0) < np.sum(ahead < 0):
         c, X = -c, -X

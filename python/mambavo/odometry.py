@@ -222,9 +222,8 @@ class Odometry:
         self._lost_count = 0
         self._ba_failures = 0
         self._recovering = False
-        # How the current map started: "two-view" (with the reference frame's index in
-        # _bootstrap_reference), "depth", or None while there is none.
-        self._map_start: Optional[str] = None
+        # The reference frame of the current map's two-view bootstrap (None: no map yet,
+        # or one started from depth).
         self._bootstrap_reference: Optional[int] = None
         self._anchor: Optional[np.ndarray] = None     # T_cw the next map starts from
         self._anchor_speed: Optional[float] = None    # per-frame motion before the loss
@@ -574,7 +573,7 @@ class Odometry:
         # With final_ba.global_start the final BA also places frames the tracker
         # could not (those that waited for a bootstrap); stats say how many.
         if refined:
-            newly = sorted(set(refined) - set(np.nonzero(placed)[0].tolist()))
+            newly = [i for i in sorted(refined) if not placed[i]]
             self._stats["final_ba"]["placed_frames"] = len(newly)
             placed[newly] = True
         T_wc = np.zeros_like(T_cw)
@@ -647,9 +646,9 @@ class Odometry:
     def _history_reaches_the_bootstrap(self) -> bool:
         """Whether the final BA's history holds the frames of the current map's two-view
         bootstrap, or there is no map (nothing placed: the history alone can place it)."""
-        if self._map_start is None:
+        if self.graph is None or not self.graph.keyframes:
             return True
-        if self._map_start != "two-view":
+        if self._bootstrap_reference is None:                  # a map started from depth
             return False
         first = next(iter(self._history.frames()), None)
         return first is not None and first[0] <= self._bootstrap_reference
@@ -775,7 +774,7 @@ class Odometry:
             self._refiner.reset()
         self._matcher_T = None
         self._init_ref = None
-        self._map_start, self._bootstrap_reference = None, None
+        self._bootstrap_reference = None
         self._state = INITIALISING
         self._recovering = True
         self._lost_count = 0
@@ -815,7 +814,7 @@ class Odometry:
                                          self.config.mapping.max_depth)
             rec.kind = "keyframe"
             self._stats["keyframes"] += 1
-            self._map_start, self._bootstrap_reference = "depth", None
+            self._bootstrap_reference = None
             self._state = TRACKING
             status = RECOVERED if self._recovering else TRACKING
             self._recovering = False
@@ -1173,7 +1172,7 @@ class Odometry:
             reference=int(ref_rec.index), frame=int(rec.index),
             parallax_deg=float(tv.parallax_deg), pose_21=to_pose7(tv.T_21).tolist()))
         self._state = TRACKING
-        self._map_start, self._bootstrap_reference = "two-view", int(ref_rec.index)
+        self._bootstrap_reference = int(ref_rec.index)
         status = RECOVERED if self._recovering else TRACKING
         self._recovering = False
         self._anchor = None
