@@ -282,7 +282,8 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
 @pytest.mark.parametrize("bad", [dict(frames=2), dict(frames=-1), dict(frames=1.5),
                                  dict(appearance_ratio=0.5), dict(iterations=0),
                                  dict(min_views=1), dict(huber_px=0.0),
-                                 dict(global_start=1)])
+                                 dict(global_start=1), dict(final_huber_px=-0.3),
+                                 dict(final_huber_px=float("nan"))])
 def test_bad_final_ba_config_is_rejected(bad):
     with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
         Config(final_ba=FinalBAConfig(**bad))
@@ -392,3 +393,39 @@ def test_global_starts_run_only_while_the_history_holds_the_bootstrap(monkeypatc
         first, global_starts = seen[-1]
         assert global_starts == (first <= reference), (history, first, reference)
     assert [g for _, g in seen] == [True, False]
+
+
+def test_the_tight_kernel_refinement_brings_a_2_2_rad_s_run_within_1_percent(monkeypatch):
+    """Seed 9 of the 2.2 rad/s preset at 640x480: the final BA under the 1.5 px kernel
+    ends 2.8 % of the path off; refined from there under ``final_huber_px`` (0.3 px in
+    ``anchored_ba``, near KLT's sub-pixel noise) 0.7 % (session 17; README)."""
+    from dataclasses import replace
+
+    import mambavo.odometry as odometry_module
+    from mambavo.data.synthetic import make_sequence
+    from mambavo.eval import Trajectory, ate
+
+    inputs = []
+    real = odometry_module.refine_poses
+
+    def spy(history, T_cw, K, cfg):
+        inputs.append((history, dict(T_cw), K, cfg))
+        return real(history, T_cw, K, cfg)
+
+    monkeypatch.setattr(odometry_module, "refine_poses", spy)
+    seq = make_sequence(9, 90, width=640, height=480, motion="rotation", scene="boxes",
+                        noise=1.0)
+    odo = Odometry(camera=seq.camera, preset="anchored_ba")
+    assert odo.config.final_ba.final_huber_px == 0.3
+    for f in seq:
+        odo.track(f.image, f.timestamp)
+    res = odo.finish()
+    gt = seq.ground_truth
+    assert res.placed.all()
+    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
+    # The same problem without the refinement (the tracker's poses are the same).
+    history, T_cw, K, cfg = inputs[-1]
+    wide = real(history, T_cw, K, replace(cfg, final_huber_px=0.0))
+    assert len(wide.T_cw) == len(gt)
+    T_wc = np.linalg.inv(np.array([wide.T_cw[i] for i in range(len(gt))]))
+    assert ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length > 0.02

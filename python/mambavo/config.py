@@ -391,13 +391,20 @@ class FinalBAConfig:
     #: Further Levenberg-Marquardt iterations for the lowest-cost solve when it stopped
     #: at ``iterations`` (0: none).
     final_iterations: int = 0
+    #: Huber threshold of those further iterations (pixels; 0: ``huber_px``). Tighter
+    #: than ``huber_px``, they run whether or not the solve had converged: the winner's
+    #: minimum refined under a kernel near KLT's sub-pixel noise, where the structured
+    #: errors of a few tenths of a pixel (corners on occluding edges, slow drift) no
+    #: longer count in full. Solved under the tight kernel from the start, the same
+    #: problem ends in other minima (fr1/360-rate seed 8: 4.7 % instead of 0.3 %).
+    final_huber_px: float = 0.0
 
     def validate(self) -> None:
         _integers(self, "frames", "iterations", "min_views", "final_iterations")
         _non_negative(self, "final_iterations")
         _check(isinstance(self.global_start, bool), "final_ba.global_start",
                "a bool", self.global_start)
-        _non_negative(self, "frames", "appearance_ratio")
+        _non_negative(self, "frames", "appearance_ratio", "final_huber_px")
         _positive(self, "iterations", "huber_px")
         _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
                self.frames)
@@ -574,10 +581,13 @@ def _anchored_ba() -> Config:
     ``track`` returns are the same, the trajectory of ``finish`` is refined. Measured
     (session 15, the shared 2-core box): within 1 % on all 10 rotation-heavy sequences
     at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
-    640x480, mixed at 320x240 (README, accuracy)."""
+    640x480, mixed at 320x240 (README, accuracy). Session 17, with the 0.3 px refinement:
+    7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
+    run at both sizes within 1 %."""
     cfg = _anchored()
     # 300: 3.5 s in finish() and 6 MiB of history (640x480); 1,000 frames took 80 s.
-    cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250)
+    cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
+                                 final_huber_px=0.3)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
     cfg.init.top_up_tracks = 600
     return cfg

@@ -25,6 +25,10 @@ problem, and it is solved a second time from a start that needs no tracker
 (:mod:`mambavo.global_start`: averaged rotations, then the linear known-rotation centres):
 on fast turns the tracker's bootstrap can be wrong and its start then ends in a minimum
 twice the true one's cost. The better fit on the edges both solves keep wins.
+
+With ``final_huber_px`` the winner is then refined under a tighter Huber kernel (0.3 px in
+``anchored_ba``, near KLT's sub-pixel noise): graduated, since the wide kernel finds the
+basin that the tight one, from the start, often misses.
 """
 
 from __future__ import annotations
@@ -121,9 +125,9 @@ class FinalBAResult:
     points: int = 0
     edges: int = 0
     left_out: int = 0          # observations left out for their appearance
-    initial_cost: float = float("nan")
-    final_cost: float = float("nan")
-    iterations: int = 0
+    initial_cost: float = float("nan")  # the winning solve's, at its start (huber_px)
+    final_cost: float = float("nan")    # at its end (under final_huber_px when that ran)
+    iterations: int = 0                 # the winner's, its further iterations included
 
     def summary(self) -> Dict[str, object]:
         return dict(status=self.status, frames=self.frames, points=self.points,
@@ -343,10 +347,11 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     fits), and the same problem is also solved from a global start: averaged rotations
     and the centres and points they make linear (:mod:`mambavo.global_start`). The one
     with the lower cost on the edges both keep (the solver masks those of points behind a
-    camera) wins, and goes on for ``cfg.final_iterations`` when it stopped at
-    ``cfg.iterations``. The global solve's gauge is set to the tracker's: the first frame
-    held at its pose and the scale set back, or (the first frame not placed by the
-    tracker) a similarity onto the placed frames.
+    camera) wins, and goes on for ``cfg.final_iterations``: under ``cfg.final_huber_px``
+    when that is set, otherwise only when it stopped at ``cfg.iterations``. The global
+    solve's gauge is set to the tracker's: the first frame held at its pose and the scale
+    set back, or (the first frame not placed by the tracker) a similarity onto the placed
+    frames.
 
     Returns an empty result (the tracker's poses stand) when the problem is too small,
     the solve fails, or (from the tracker's start) a frame would turn by more than 5
@@ -380,10 +385,11 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     host = frame[first_edge]
     out.frames, out.points, out.edges = len(rows), n_points, len(track)
 
-    def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations):
+    def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations,
+              huber: float = cfg.huber_px):
         return bundle_adjust(np.array([to_pose7(T) for T in T_start]), K,
                              point.astype(np.int64), frame, pix, n_fixed=1,
-                             huber=float(cfg.huber_px), inverse_depth=inv_depth,
+                             huber=float(huber), inverse_depth=inv_depth,
                              point_hosts=host.astype(np.int64),
                              host_pixels=pix[first_edge], max_iterations=int(iterations))
 
@@ -445,15 +451,22 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     for cand in candidates[1:]:
         if better(cand[0], res):
             res, T_start, start = cand
-    res_initial = float(res.initial_cost)
-    if cfg.final_iterations > 0 and str(res.status) == "max_iterations":
+    res_initial, iterations = float(res.initial_cost), int(res.iterations)
+    final_huber = float(cfg.final_huber_px or cfg.huber_px)
+    if final_huber != cfg.huber_px and cfg.final_iterations > 0:
+        # The winner's minimum, refined under the tighter kernel from where it stopped.
+        more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
+                     cfg.final_iterations, huber=final_huber)
+        if why_not(more, T_start, start) is None:
+            res, iterations = more, iterations + int(more.iterations)
+    elif cfg.final_iterations > 0 and str(res.status) == "max_iterations":
         # The winner goes on from where it stopped (its poses and inverse depths).
         more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
                      cfg.final_iterations)
         if why_not(more, T_start, start) is None and not better(res, more):
-            res = more
+            res, iterations = more, iterations + int(more.iterations)
     out.initial_cost, out.final_cost = float(res_initial), float(res.final_cost)
-    out.iterations = int(res.iterations)
+    out.iterations = iterations
     out.status = str(res.status) if start == "tracker" else f"{res.status} ({start} start)"
     T1 = from_pose7(np.asarray(res.poses_cw))
     T1 = _gauge_to_tracker(T1, rows, placed_ok, first_fixed=rows[0][0] in placed_ok)
