@@ -140,3 +140,18 @@ def test_known_rotation_centres_of_nothing_is_none():
 def test_averaging_a_single_frame_returns_it(frames):
     R = np.tile(np.eye(3), (frames, 1, 1))
     np.testing.assert_array_equal(average_rotations(R, []), R)
+
+
+def test_rotation_angle_deg_is_the_angle_between_rotations_batched():
+    from mambavo.vo_geometry import rotation_angle_deg
+
+    axes = np.array([[0.0, 0.0, 1.0], [1.0, 2.0, -1.0], [-3.0, 0.5, 0.2]])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.radians([0.01, 37.0, 179.0])
+    Ra = np.array([_so3_exp(a * u) for a, u in zip(angles, axes)])
+    Rb = np.array([_so3_exp(np.array([0.3, -0.2, 0.1])) for _ in angles])
+    # Ra Rb against Rb: the angle of Ra, whichever side the common rotation is on.
+    np.testing.assert_allclose(rotation_angle_deg(Ra @ Rb, Rb), np.degrees(angles),
+                               atol=1e-5)
+    np.testing.assert_allclose(rotation_angle_deg(Ra), np.degrees(angles), atol=1e-5)
+    assert float(rotation_angle_deg(Ra[1], Ra[1])) == pytest.approx(0.0, abs=1e-5)

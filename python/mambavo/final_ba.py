@@ -44,7 +44,7 @@ from .frontends.base import Observations
 from .solvers import bundle_adjust
 from .global_start import average_rotations, essential_rotations, known_rotation_centres
 from .vo_geometry import (bearings, dlt_points, from_pose7, robust_rotation_only_fit,
-                          to_pose7)
+                          rotation_angle_deg, to_pose7)
 
 __all__ = ["TrackHistory", "FinalBAResult", "refine_poses"]
 
@@ -170,12 +170,6 @@ def _component_of_last(frame: np.ndarray, point: np.ndarray, n_frames: int) -> n
             break
         label = new
     return label == label[n_frames - 1]
-
-
-def _rotation_change_deg(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
-    R = np.einsum("nij,nkj->nik", Ta[:, :3, :3], Tb[:, :3, :3])
-    c = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def _chain_rotations(rows, K, min_common: int) -> Optional[np.ndarray]:
@@ -438,7 +432,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         if start == "tracker" and not r.final_cost <= r.initial_cost:
             return "cost rose"
         if start == "tracker" and \
-                np.max(_rotation_change_deg(T, T_start)) > _MAX_ROTATION_CHANGE_DEG:
+                np.max(rotation_angle_deg(T[:, :3, :3], T_start[:, :3, :3])) > _MAX_ROTATION_CHANGE_DEG:
             return "turned"
         return None
 

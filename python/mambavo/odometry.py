@@ -34,10 +34,10 @@ from .frontends.base import MotionHint
 from .graph import PointFrameGraph, write_ply
 from .multiview import multi_view_motion
 from .vo_geometry import (TwoViewOutcome, apply_homography, from_pose7, interpolate_pose,
-                          invert, orthonormalise, robust_rotation_only_fit, rotation_flows,
-                          rotation_homography, rotation_only_fit, sampson_distance,
-                          solve_pnp, solve_two_view, solver_backend, to_pose7,
-                          triangulate_linear)
+                          invert, orthonormalise, robust_rotation_only_fit,
+                          rotation_angle_deg, rotation_flows, rotation_homography,
+                          rotation_only_fit, sampson_distance, solve_pnp, solve_two_view,
+                          solver_backend, to_pose7, triangulate_linear)
 from .vo_geometry import project as project_points
 
 __all__ = ["Odometry", "TrackResult", "OdometryResult", "FrameReport", "STATUSES"]
@@ -1349,7 +1349,7 @@ class Odometry:
         T_pred = self._predict(rec.index)
         T_rel_pred = T_pred @ invert(ref.T_cw)
         # The rotation must agree with the constant-velocity prediction, roughly.
-        if _rotation_deg(tv.T_21[:3, :3] @ T_rel_pred[:3, :3].T) > 20.0:
+        if rotation_angle_deg(tv.T_21[:3, :3], T_rel_pred[:3, :3]) > 20.0:
             return None
         # The baseline: the length that best explains the map points this frame sees
         # (a 1-D search over the scale), else the constant-velocity prediction's.
@@ -1525,10 +1525,6 @@ class Odometry:
         self._mark_placed(rec, T)
         return self._result(rec, T, is_kf, status, n_inl, True,
                             "two-view recovery" if forced else "")
-
-
-def _rotation_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _index_of(ids_ref: np.ndarray, ids: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ __all__ = [
     "solve_pnp", "solve_two_view", "PnPOutcome", "TwoViewOutcome", "solver_backend",
     "interpolate_pose", "sampson_distance", "rotation_flows", "rotation_only_fit",
     "robust_rotation_only_fit", "rotation_homography", "apply_homography",
+    "rotation_angle_deg",
 ]
 
 
@@ -49,6 +50,15 @@ def invert(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
     out[..., 3, 3] = 1.0
     return out
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: Optional[np.ndarray] = None):
+    """Angle in degrees of the rotation between ``Ra`` and ``Rb`` (of ``Ra`` alone without
+    it), over any leading axes: ``trace(Ra Rbᵀ) = Σ Ra ∘ Rb``."""
+    Ra = np.asarray(Ra, np.float64)
+    t = np.trace(Ra, axis1=-2, axis2=-1) if Rb is None else \
+        np.einsum("...ij,...ij->...", Ra, np.asarray(Rb, np.float64))
+    return np.degrees(np.arccos(np.clip((t - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def orthonormalise(T: np.ndarray) -> np.ndarray:
@@ -374,14 +384,9 @@ def solve_two_view(uv1: np.ndarray, uv2: np.ndarray, K: np.ndarray, *, threshold
                             max_reprojection_px or 2 * threshold_px, seed)
 
 
-def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def _same_motion(Ta: np.ndarray, Tb: np.ndarray) -> bool:
     ang = np.degrees(np.arccos(np.clip(np.dot(Ta[:3, 3], Tb[:3, 3]), -1.0, 1.0)))
-    return ang < 5.0 and _rotation_angle_deg(Ta[:3, :3], Tb[:3, :3]) < 0.5
+    return ang < 5.0 and rotation_angle_deg(Ta[:3, :3], Tb[:3, :3]) < 0.5
 
 
 def _refine_two_view(T, X, p1, p2, K, sel) -> np.ndarray:
