@@ -269,9 +269,9 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
     assert len(h) == 3 and [f[0] for f in h.frames()] == [2, 3, 4]
     assert h.nbytes == 3 * 2 * (8 + 8 + 4)         # int64 id, 2 float32, float32
     h.add(4, obs([5, 6, 7]))               # a keyframe's new detections after its tracks
-    ids = dict((i, ids) for i, ids, _, _ in h.frames())[4]
+    ids = dict((i, ids) for i, ids, *_ in h.frames())[4]
     assert ids.tolist() == [4, 5, 6, 7]
-    app = dict((i, a) for i, _, _, a in h.frames())[4]
+    app = dict((i, a) for i, _, _, a, _ in h.frames())[4]
     assert np.all(np.isnan(app))           # not measured
     h.clear()
     assert len(h) == 0
@@ -346,7 +346,7 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
     """The generator's rotation-heavy preset (2.2 rad/s yaw, 0.12 m/s), seed 0 at
     640x480: the tracker bootstraps only at frame 63 (reference 50) and, without the
     top-up and the global starts, places 40 of 90 frames (14.3 %); with them the final BA
-    places all 90, from its global start, 0.78 % of the path (session 16; README)."""
+    places all 90, from its global start, 0.51 % of the path (session 17; README)."""
     from mambavo.data.synthetic import make_sequence
     from mambavo.eval import ate
 
@@ -395,10 +395,52 @@ def test_global_starts_run_only_while_the_history_holds_the_bootstrap(monkeypatc
     assert [g for _, g in seen] == [True, False]
 
 
-def test_the_tight_kernel_refinement_brings_a_2_2_rad_s_run_within_1_percent(monkeypatch):
-    """Seed 9 of the 2.2 rad/s preset at 640x480: the final BA under the 1.5 px kernel
-    ends 2.8 % of the path off; refined from there under ``final_huber_px`` (0.3 px in
-    ``anchored_ba``, near KLT's sub-pixel noise) 0.7 % (session 17; README)."""
+def test_structure_tensors_weigh_the_final_ba_by_lucas_kanade_s_covariance():
+    """Tracks of low-texture windows are noisier (Lucas-Kanade's covariance is
+    sigma^2 M^-1): with each observation's structure tensor M in the history the solve
+    weighs them down, and recovers the poses better than with all of them weighed alike."""
+    T, X, start = _scene(seed=4, points=500)
+    rng = np.random.default_rng(7)
+    weak = rng.random(len(X)) < 0.4          # 40 % of the points: 5x the noise
+    per_frame = []
+    for obs in _observe(T, X, start, noise=0.0):
+        w = weak[obs.ids]
+        uv = obs.uv + rng.normal(0.0, 1.0, obs.uv.shape) * np.where(w, 1.5, 0.3)[:, None]
+        m = np.where(w, 1.0 / 25.0, 1.0)[:, None] * np.array([900.0, 900.0, 0.0])
+        per_frame.append((obs.ids, uv, m))
+    cfg = FinalBAConfig(frames=1000, iterations=50)
+    errors = {}
+    for name, with_structure in (("alike", False), ("structure", True)):
+        h = TrackHistory(1000)
+        for k, (ids, uv, m) in enumerate(per_frame):
+            h.add(k, Observations(ids, uv, np.ones(len(ids)),
+                                  structure=m if with_structure else None))
+        res = refine_poses(h, {k: Tk.copy() for k, Tk in enumerate(T)}, K, cfg)
+        assert sorted(res.T_cw) == list(range(len(T))), res.summary()
+        errors[name] = _centre_error(T, res.T_cw)
+    assert errors["structure"] < 0.7 * errors["alike"], errors
+
+
+def test_the_history_keeps_structure_tensors_and_nan_where_not_measured():
+    h = TrackHistory(10)
+    m = np.array([[4.0, 1.0, 0.5], [2.0, 2.0, 0.0]])
+    h.add(0, Observations(np.array([1, 2]), np.zeros((2, 2)), np.ones(2), structure=m))
+    h.add(0, Observations(np.array([2, 3]), np.ones((2, 2)), np.ones(2)))   # 3 is new
+    (_, ids, _, _, st), = h.frames()
+    assert ids.tolist() == [1, 2, 3]
+    np.testing.assert_allclose(st[:2], m)
+    assert np.all(np.isnan(st[2]))
+    with pytest.raises(ValueError, match="structure"):
+        Observations(np.array([1, 2]), np.zeros((2, 2)), np.ones(2), structure=np.ones((2, 2)))
+
+
+def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_percent(
+        monkeypatch):
+    """Seed 3 of the 2.2 rad/s preset at 640x480, 0.27 % of the path with ``anchored_ba``:
+    the final BA weighs each observation by its window's structure tensor
+    (``frontend.structure_tensor``) and refines its winner under ``final_huber_px``
+    (0.3 px). The same tracks weighed alike end at 1.34 %, and without the refinement
+    at 1.88 % (session 17; README)."""
     from dataclasses import replace
 
     import mambavo.odometry as odometry_module
@@ -409,23 +451,31 @@ def test_the_tight_kernel_refinement_brings_a_2_2_rad_s_run_within_1_percent(mon
     real = odometry_module.refine_poses
 
     def spy(history, T_cw, K, cfg):
-        inputs.append((history, dict(T_cw), K, cfg))
+        inputs.append((history, {k: v.copy() for k, v in T_cw.items()}, K, cfg))  # not views
         return real(history, T_cw, K, cfg)
 
     monkeypatch.setattr(odometry_module, "refine_poses", spy)
-    seq = make_sequence(9, 90, width=640, height=480, motion="rotation", scene="boxes",
+    seq = make_sequence(3, 90, width=640, height=480, motion="rotation", scene="boxes",
                         noise=1.0)
     odo = Odometry(camera=seq.camera, preset="anchored_ba")
-    assert odo.config.final_ba.final_huber_px == 0.3
+    assert odo.config.frontend.structure_tensor and odo.config.final_ba.final_huber_px == 0.3
     for f in seq:
         odo.track(f.image, f.timestamp)
     res = odo.finish()
     gt = seq.ground_truth
     assert res.placed.all()
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
-    # The same problem without the refinement (the tracker's poses are the same).
     history, T_cw, K, cfg = inputs[-1]
-    wide = real(history, T_cw, K, replace(cfg, final_huber_px=0.0))
-    assert len(wide.T_cw) == len(gt)
-    T_wc = np.linalg.inv(np.array([wide.T_cw[i] for i in range(len(gt))]))
-    assert ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length > 0.02
+    alike = TrackHistory(history.max_frames)
+    for i, ids, uv, app, st in history.frames():
+        assert np.all(np.isfinite(st))            # KLT measured every observation
+        alike.add(i, Observations(ids, uv.astype(np.float64), np.ones(len(ids)),
+                                  appearance=app.astype(np.float64)))
+
+    def ate_of(r):
+        assert len(r.T_cw) == len(gt), r.summary()
+        T_wc = np.linalg.inv(np.array([r.T_cw[i] for i in range(len(gt))]))
+        return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
+
+    assert ate_of(real(alike, T_cw, K, cfg)) > 0.011
+    assert ate_of(real(history, T_cw, K, replace(cfg, final_huber_px=0.0))) > 0.015

@@ -281,3 +281,41 @@ def test_klt_observations_carry_the_structure_information():
             assert both.information.shape == (len(obs) + 5, 3)
     with pytest.raises(ValueError, match="information"):
         Observations(np.zeros(2, np.int64), np.zeros((2, 2)), np.ones(2), np.zeros((3, 3)))
+
+
+def test_structure_tensor_is_the_mean_squared_gradient_over_the_window():
+    from mambavo.frontends.base import structure_tensor
+
+    x = np.arange(80, dtype=np.float32)
+    ramp = np.tile(2.0 * x, (60, 1))                 # dI/dx = 2, dI/dy = 0
+    np.testing.assert_allclose(structure_tensor(ramp, np.array([[40.0, 30.0]]), 21),
+                               [[4.0, 0.0, 0.0]], atol=1e-4)
+    np.testing.assert_allclose(structure_tensor(ramp.T.copy(), np.array([[30.0, 40.0]]), 21),
+                               [[0.0, 4.0, 0.0]], atol=1e-4)
+    diag = np.add.outer(2.0 * np.arange(60, dtype=np.float32), 2.0 * x)   # I = 2x + 2y
+    np.testing.assert_allclose(structure_tensor(diag, np.array([[40.0, 30.0]]), 21),
+                               [[4.0, 4.0, 4.0]], atol=1e-4)
+    assert structure_tensor(ramp, np.zeros((0, 2)), 21).shape == (0, 3)
+
+
+def test_klt_observations_carry_their_structure_tensor_when_asked(turning_seq):
+    import cv2
+
+    _, frames = turning_seq
+    gray = [cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY) for f in frames[:3]]
+    m = make_matcher(Config.from_preset("anchored", frontend__structure_tensor=True).frontend)
+    m.track(gray[0])
+    m.accept()
+    new = m.make_keyframe()
+    obs = m.track(gray[1])
+    for o in (new, obs):
+        assert o.structure is not None and o.structure.shape == (len(o), 3)
+        assert np.all(np.isfinite(o.structure)) and np.all(o.structure[:, :2] > 0)
+        # positive semi-definite
+        assert np.all(o.structure[:, 0] * o.structure[:, 1] >= o.structure[:, 2] ** 2 - 1e-6)
+    plain = make_matcher(Config.from_preset("anchored").frontend)
+    plain.track(gray[0])
+    plain.accept()
+    assert plain.make_keyframe().structure is None
+    with pytest.raises(ValueError, match="structure_tensor"):
+        Config.from_preset("anchored", frontend__structure_tensor=1)

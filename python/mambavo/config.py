@@ -110,6 +110,10 @@ class FrontendConfig:
     #: (along an edge, where a track slides) gets ``structure_ratio * lambda_min /
     #: lambda_max`` of the strong axis's, at most 1. 0: isotropic information.
     structure_ratio: float = 0.0
+    #: KLT: attach each observation's structure tensor over the tracking window
+    #: (``Observations.structure``), by which the final BA weighs it (``final_ba``): a
+    #: window of low texture or on an edge tracks worse (Lucas-Kanade's covariance).
+    structure_tensor: bool = False
     #: ``learned``: checkpoint path ("" = the shipped ``mambavo/weights/default.pt``),
     #: network preset (``mambavo.nets.config``) and torch device ("cpu", "cuda:0", ...).
     weights: str = ""
@@ -131,6 +135,8 @@ class FrontendConfig:
                self.anchor_neighbours)
         _check(isinstance(self.anchor_rotation, bool), "frontend.anchor_rotation",
                "True or False", self.anchor_rotation)
+        _check(isinstance(self.structure_tensor, bool), "frontend.structure_tensor",
+               "True or False", self.structure_tensor)
         _non_negative(self, "pyramid_levels", "border", "structure_ratio")
         _check(self.win_size % 2 == 1 and self.win_size >= 5, "frontend.win_size",
                "an odd integer >= 5", self.win_size)
@@ -366,7 +372,9 @@ class FinalBAConfig:
     """Bundle adjustment over every recent frame's tracks when the trajectory is read
     (``Odometry.finish``; ``mambavo.final_ba``). The window BA sees keyframes only, and
     a non-keyframe is placed relative to them; on rotation-dominant motion each frame adds
-    little translation, and the frames between keyframes hold most of the constraints."""
+    little translation, and the frames between keyframes hold most of the constraints.
+    Observations that carry a structure tensor (``frontend.structure_tensor``) are
+    weighed by it."""
 
     #: The last this many frames are refined (their tracks kept in a bounded history);
     #: 0: off.
@@ -583,13 +591,16 @@ def _anchored_ba() -> Config:
     at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
     640x480, mixed at 320x240 (README, accuracy). Session 17, with the 0.3 px refinement:
     7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
-    run at both sizes within 1 %."""
+    run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
+    1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows."""
     cfg = _anchored()
     # 300: 3.5 s in finish() and 6 MiB of history (640x480); 1,000 frames took 80 s.
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
                                  final_huber_px=0.3)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
     cfg.init.top_up_tracks = 600
+    # The final BA weighs each observation by its window's structure tensor.
+    cfg.frontend.structure_tensor = True
     return cfg
 
 

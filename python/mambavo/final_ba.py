@@ -29,6 +29,11 @@ twice the true one's cost. The better fit on the edges both solves keep wins.
 With ``final_huber_px`` the winner is then refined under a tighter Huber kernel (0.3 px in
 ``anchored_ba``, near KLT's sub-pixel noise): graduated, since the wide kernel finds the
 basin that the tight one, from the start, often misses.
+
+Where the front end measured each observation's structure tensor M (``Observations.
+structure``; KLT with ``frontend.structure_tensor``, on in ``anchored_ba``) every solve
+weighs the observation by it: Lucas-Kanade's estimate has covariance proportional to
+M^-1, so a window of low texture (a tile's plain interior) or on an edge counts less.
 """
 
 from __future__ import annotations
@@ -64,6 +69,13 @@ class _FrameTracks:
     ids: np.ndarray       # (N,) int64 track ids
     uv: np.ndarray        # (N, 2) float32 pixels
     appearance: np.ndarray  # (N,) float32, NaN: not measured
+    structure: Optional[np.ndarray]  # (N, 3) float32 structure tensors, NaN: not
+                                     # measured; None: none measured (no memory)
+
+    def structure_or_unknown(self) -> np.ndarray:
+        if self.structure is not None:
+            return self.structure
+        return np.full((len(self.ids), 3), np.nan, np.float32)
 
 
 class TrackHistory:
@@ -83,6 +95,7 @@ class TrackHistory:
     def nbytes(self) -> int:
         """Bytes held by the stored arrays."""
         return sum(f.ids.nbytes + f.uv.nbytes + f.appearance.nbytes
+                   + (0 if f.structure is None else f.structure.nbytes)
                    for f in self._frames.values())
 
     def clear(self) -> None:
@@ -93,25 +106,32 @@ class TrackHistory:
         """Adds frame ``index``'s observations; a frame added again gets the tracks it
         did not have appended (a keyframe's new detections after its tracks)."""
         app = obs.appearance_or_unknown().astype(np.float32)
+        st = None if obs.structure is None else np.asarray(obs.structure, np.float32)
         ids = np.asarray(obs.ids, np.int64)
         uv = np.asarray(obs.uv, np.float32)
         old = self._frames.get(index)
         if old is not None:
             new = ~np.isin(ids, old.ids)
+            if st is not None or old.structure is not None:
+                st_new = obs.structure_or_unknown().astype(np.float32)[new]
+                st = np.concatenate([old.structure_or_unknown(), st_new])
             self._frames[index] = _FrameTracks(np.concatenate([old.ids, ids[new]]),
                                                np.concatenate([old.uv, uv[new]]),
-                                               np.concatenate([old.appearance, app[new]]))
+                                               np.concatenate([old.appearance, app[new]]),
+                                               st)
             return
         self._order.append(index)
-        self._frames[index] = _FrameTracks(ids.copy(), uv.copy(), app.copy())
+        self._frames[index] = _FrameTracks(ids.copy(), uv.copy(), app.copy(),
+                                           None if st is None else st.copy())
         while len(self._order) > self.max_frames:
             del self._frames[self._order.popleft()]
 
     def frames(self):
-        """``(index, ids, uv, appearance)`` per frame, oldest first."""
+        """``(index, ids, uv, appearance, structure)`` per frame, oldest first (structure
+        NaN where not measured)."""
         for i in self._order:
             f = self._frames[i]
-            yield i, f.ids, f.uv, f.appearance
+            yield i, f.ids, f.uv, f.appearance, f.structure_or_unknown()
 
 
 @dataclass
@@ -177,7 +197,7 @@ def _chain_rotations(rows, K, min_common: int) -> Optional[np.ndarray]:
     rotation-only fits of consecutive rows' common tracks; ``None`` where two consecutive
     rows share fewer than ``min_common`` tracks."""
     R = [np.eye(3)]
-    for (_, ids_a, uv_a, _), (_, ids_b, uv_b, _) in zip(rows[:-1], rows[1:]):
+    for (_, ids_a, uv_a, *_), (_, ids_b, uv_b, *_) in zip(rows[:-1], rows[1:]):
         _, a, b = np.intersect1d(ids_a, ids_b, return_indices=True)
         if len(a) < max(min_common, 3):
             return None
@@ -188,13 +208,14 @@ def _chain_rotations(rows, K, min_common: int) -> Optional[np.ndarray]:
 
 
 def _edges(rows, cfg: FinalBAConfig, out: FinalBAResult):
-    """The problem's edges ``(rows, frame, track, pix)`` after the appearance, view-count,
-    points-per-frame and linkage filters (``rows`` renumbered), or ``None`` (``out.status``
-    says why)."""
+    """The problem's edges ``(rows, frame, track, pix, structure)`` after the appearance,
+    view-count, points-per-frame and linkage filters (``rows`` renumbered), or ``None``
+    (``out.status`` says why)."""
     frame = np.concatenate([np.full(len(r[1]), k, np.int64) for k, r in enumerate(rows)])
     track = np.concatenate([r[1] for r in rows])
     pix = np.concatenate([r[2] for r in rows]).astype(np.float64)
     app = np.concatenate([r[3] for r in rows])
+    st = np.concatenate([r[4] for r in rows]).astype(np.float64)
     keep = np.ones(len(track), bool)
     if cfg.appearance_ratio > 0:
         keep = ~(app > cfg.appearance_ratio)        # NaN (not measured) is kept
@@ -202,9 +223,9 @@ def _edges(rows, cfg: FinalBAConfig, out: FinalBAResult):
         # grows (the background has not moved much yet).
         keep &= ~np.isin(track, np.unique(track[~keep]))
     out.left_out = int(np.sum(~keep))
-    frame, track, pix = frame[keep], track[keep], pix[keep]
+    frame, track, pix, st = frame[keep], track[keep], pix[keep], st[keep]
     keep = _seen_enough(track, cfg.min_views)
-    frame, track, pix = frame[keep], track[keep], pix[keep]
+    frame, track, pix, st = frame[keep], track[keep], pix[keep], st[keep]
     if len(track) == 0:
         out.status = "too_few_points"
         return None
@@ -218,14 +239,32 @@ def _edges(rows, cfg: FinalBAConfig, out: FinalBAResult):
                                     point_u, int(used.sum()))
         used[np.nonzero(used)[0][~linked]] = False
     keep = used[frame]
-    frame, track, pix = frame[keep], track[keep], pix[keep]
+    frame, track, pix, st = frame[keep], track[keep], pix[keep], st[keep]
     keep = _seen_enough(track, cfg.min_views)
-    frame, track, pix = frame[keep], track[keep], pix[keep]
+    frame, track, pix, st = frame[keep], track[keep], pix[keep], st[keep]
     kept_rows = np.unique(frame)
     if len(kept_rows) < 3:
         out.status = "too_few_frames"
         return None
-    return [rows[k] for k in kept_rows], np.searchsorted(kept_rows, frame), track, pix
+    return [rows[k] for k in kept_rows], np.searchsorted(kept_rows, frame), track, pix, st
+
+
+def _window_information(structure: np.ndarray) -> Optional[np.ndarray]:
+    """(E, 3) ``[i_xx, i_yy, i_xy]`` per edge from its tracking window's structure tensor
+    (Lucas-Kanade's inverse covariance up to the noise), relative to the median window's
+    (the Huber threshold then stays in pixels of a median window), with a floor of 1 % of
+    it on the diagonal (positive definite); edges not measured (NaN) get the median's.
+    ``None`` when none is measured."""
+    ok = np.all(np.isfinite(structure), axis=1)
+    if not ok.any():
+        return None
+    scale = float(np.median(0.5 * (structure[ok, 0] + structure[ok, 1])))
+    if not scale > 0:
+        return None
+    info = np.tile(np.array([1.0, 1.0, 0.0]), (len(structure), 1))
+    info[ok] = structure[ok] / scale
+    info[ok, :2] += 0.01
+    return info
 
 
 def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
@@ -353,8 +392,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     K = np.asarray(K, np.float64)
     out = FinalBAResult(status="too_few_frames")
     placed_ok = {i: T for i, T in T_cw.items() if np.all(np.isfinite(T))}
-    rows = [(i, ids, uv, app) for i, ids, uv, app in history.frames()
-            if len(ids) and (cfg.global_start or i in placed_ok)]
+    rows = [r for r in history.frames() if len(r[1]) and (cfg.global_start or r[0] in placed_ok)]
     if len(rows) < 3:
         return out
     R_chain = None
@@ -367,7 +405,10 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             problem = _edges(rows, cfg, out) if len(rows) >= 3 else None
     if problem is None:
         return out
-    rows, frame, track, pix = problem
+    rows, frame, track, pix, structure = problem
+    info = _window_information(structure)
+    weights = {} if info is None else dict(
+        weights=np.ascontiguousarray(info[:, :2]), weights_xy=np.ascontiguousarray(info[:, 2]))
     # Host: the first frame that sees the point (edges are in frame order).
     _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
     # The last view: the first occurrence in the reversed edges (same sorted track order).
@@ -382,7 +423,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations,
               huber: float = cfg.huber_px):
         return bundle_adjust(np.array([to_pose7(T) for T in T_start]), K,
-                             point.astype(np.int64), frame, pix, n_fixed=1,
+                             point.astype(np.int64), frame, pix, n_fixed=1, **weights,
                              huber=float(huber), inverse_depth=inv_depth,
                              point_hosts=host.astype(np.int64),
                              host_pixels=pix[first_edge], max_iterations=int(iterations))
@@ -402,8 +443,13 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     k2 = float(cfg.huber_px) ** 2
 
     def edge_costs(r) -> np.ndarray:
-        """0.5 rho(|r|^2) per edge (Huber, as the solver's cost)."""
-        sq = np.sum(np.asarray(r.residuals, np.float64) ** 2, axis=1)
+        """0.5 rho(r^T I r) per edge (Huber on the whitened residual, as the solver's)."""
+        e = np.asarray(r.residuals, np.float64)
+        if info is None:
+            sq = np.sum(e ** 2, axis=1)
+        else:
+            sq = info[:, 0] * e[:, 0] ** 2 + info[:, 1] * e[:, 1] ** 2 \
+                + 2.0 * info[:, 2] * e[:, 0] * e[:, 1]
         return 0.5 * np.where(sq <= k2, sq, 2.0 * np.sqrt(k2 * sq) - k2)
 
     def better(a, b) -> bool:
@@ -431,8 +477,8 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             return "not finite"
         if start == "tracker" and not r.final_cost <= r.initial_cost:
             return "cost rose"
-        if start == "tracker" and \
-                np.max(rotation_angle_deg(T[:, :3, :3], T_start[:, :3, :3])) > _MAX_ROTATION_CHANGE_DEG:
+        turned = rotation_angle_deg(T[:, :3, :3], T_start[:, :3, :3])
+        if start == "tracker" and np.max(turned) > _MAX_ROTATION_CHANGE_DEG:
             return "turned"
         return None
 

@@ -438,7 +438,8 @@ class Odometry:
         uv[sel] = uv_t
         # Weight 0 = the GMM rejects the match; keep it positive (the BA's information).
         weights[sel] = weights[sel] * np.clip(w, 1e-3, 1.0)
-        return Observations(obs.ids, uv, weights, obs.information, obs.appearance)
+        return Observations(obs.ids, uv, weights, obs.information, obs.appearance,
+                            obs.structure)
 
     def _keyframe_to_loop_closer(self, kf, X: np.ndarray) -> None:
         """``graph.on_evict``: a keyframe left the window (its pose is final): queue it."""

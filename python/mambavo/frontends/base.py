@@ -27,7 +27,7 @@ from typing import Optional, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Observations", "Matcher", "MotionHint", "empty_observations", "spread_mask",
-           "structure_information", "isotropic_information"]
+           "structure_information", "structure_tensor", "isotropic_information"]
 
 
 @dataclass(frozen=True)
@@ -39,13 +39,18 @@ class Observations:
     :func:`structure_information`; optionally ``appearance`` (N,) float64: how much each
     patch differs from its anchor's, relative to the frame's median (KLT's anchor
     refinement; 0 for a new detection, NaN where not measured, None: no front end's
-    measure)."""
+    measure); optionally ``structure`` (N, 3) float64 ``[m_xx, m_yy, m_xy]``: the
+    structure tensor of each observation's tracking window (:func:`structure_tensor`,
+    Lucas-Kanade's inverse covariance up to the image noise; KLT with
+    ``frontend.structure_tensor``; NaN where not measured), which the final BA weighs
+    by."""
 
     ids: np.ndarray
     uv: np.ndarray
     weights: np.ndarray
     information: Optional[np.ndarray] = None
     appearance: Optional[np.ndarray] = None
+    structure: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -56,6 +61,8 @@ class Observations:
             raise ValueError(f"observations: {n} ids, information {self.information.shape}")
         if self.appearance is not None and self.appearance.shape != (n,):
             raise ValueError(f"observations: {n} ids, appearance {self.appearance.shape}")
+        if self.structure is not None and self.structure.shape != (n, 3):
+            raise ValueError(f"observations: {n} ids, structure {self.structure.shape}")
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -69,13 +76,20 @@ class Observations:
     def subset(self, mask: np.ndarray) -> "Observations":
         info = None if self.information is None else self.information[mask]
         app = None if self.appearance is None else self.appearance[mask]
-        return Observations(self.ids[mask], self.uv[mask], self.weights[mask], info, app)
+        st = None if self.structure is None else self.structure[mask]
+        return Observations(self.ids[mask], self.uv[mask], self.weights[mask], info, app, st)
 
     def appearance_or_unknown(self) -> np.ndarray:
         """``appearance``, or NaN (not measured) rows when there is none."""
         if self.appearance is not None:
             return self.appearance
         return np.full(len(self.ids), np.nan)
+
+    def structure_or_unknown(self) -> np.ndarray:
+        """``structure``, or NaN (not measured) rows when there is none."""
+        if self.structure is not None:
+            return self.structure
+        return np.full((len(self.ids), 3), np.nan)
 
     @staticmethod
     def concat(a: "Observations", b: "Observations") -> "Observations":
@@ -85,8 +99,11 @@ class Observations:
         app = None
         if a.appearance is not None or b.appearance is not None:
             app = np.concatenate([a.appearance_or_unknown(), b.appearance_or_unknown()])
+        st = None
+        if a.structure is not None or b.structure is not None:
+            st = np.concatenate([a.structure_or_unknown(), b.structure_or_unknown()])
         return Observations(np.concatenate([a.ids, b.ids]), np.concatenate([a.uv, b.uv]),
-                            np.concatenate([a.weights, b.weights]), info, app)
+                            np.concatenate([a.weights, b.weights]), info, app, st)
 
 
 _MIN_WEAK = 1e-2
@@ -95,6 +112,31 @@ _MIN_WEAK = 1e-2
 def isotropic_information(n: int) -> np.ndarray:
     """(n, 3) rows ``[1, 1, 0]``: the identity information of :class:`Observations`."""
     return np.tile(np.array([1.0, 1.0, 0.0]), (int(n), 1))
+
+
+def structure_tensor(gray: np.ndarray, uv: np.ndarray, win: int) -> np.ndarray:
+    """(N, 3) ``[m_xx, m_yy, m_xy]``: the mean of ``grad I grad I^T`` (central differences,
+    grey levels per pixel) over the ``win`` x ``win`` window at each pixel ``uv`` (rounded;
+    the image's border replicated). Lucas-Kanade's estimate of a window's shift has
+    covariance ``sigma^2 / win^2 M^-1`` for image noise ``sigma``: low texture and edges
+    are unsure. Only the windows are read (a whole-image filter took 10x longer)."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    if len(uv) == 0:
+        return np.zeros((0, 3))
+    g = np.asarray(gray, np.float32)
+    h, w = g.shape
+    r = int(win) // 2 + 1                      # one more pixel for the differences
+    j = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    i = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    d = np.arange(-r, r + 1)
+    rows = np.clip(i[:, None] + d, 0, h - 1)
+    cols = np.clip(j[:, None] + d, 0, w - 1)
+    p = g[rows[:, :, None], cols[:, None, :]]           # (N, 2r+1, 2r+1)
+    gx = (p[:, 1:-1, 2:] - p[:, 1:-1, :-2]).reshape(len(uv), -1)
+    gy = (p[:, 2:, 1:-1] - p[:, :-2, 1:-1]).reshape(len(uv), -1)
+    n = 4.0 * gx.shape[1]                      # the mean, and the differences' 1/2
+    return np.stack([np.einsum("nk,nk->n", gx, gx), np.einsum("nk,nk->n", gy, gy),
+                     np.einsum("nk,nk->n", gx, gy)], axis=1).astype(np.float64) / n
 
 
 def structure_information(gray: np.ndarray, uv: np.ndarray, win: int,
@@ -108,21 +150,11 @@ def structure_information(gray: np.ndarray, uv: np.ndarray, win: int,
     gets 1 and its weak axis ``min(1, ratio * lambda_min / lambda_max)`` (at least 0.01,
     so the information stays positive definite), so patches whose eigenvalues lie within
     ``ratio`` of each other stay isotropic. Flat patches (M = 0) get ``[1, 1, 0]``."""
-    import cv2
-
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     out = isotropic_information(len(uv))
     if len(uv) == 0:
         return out
-    g = np.asarray(gray, np.float32)
-    gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1.0 / 32)
-    gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1.0 / 32)
-    k = (int(win), int(win))
-    h, w = g.shape
-    j = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
-    i = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
-    a, b, c = (cv2.boxFilter(m, -1, k, normalize=True)[i, j].astype(np.float64)
-               for m in (gx * gx, gy * gy, gx * gy))
+    a, b, c = structure_tensor(gray, uv, win).T
     half_tr = 0.5 * (a + b)
     disc = np.sqrt(np.maximum(0.25 * (a - b) ** 2 + c * c, 0.0))
     hi, lo = half_tr + disc, half_tr - disc

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..config import FrontendConfig
 from .base import (MotionHint, Observations, empty_observations, in_bounds, spread_mask,
-                   structure_information)
+                   structure_information, structure_tensor)
 
 __all__ = ["KLTMatcher"]
 
@@ -151,7 +151,9 @@ class KLTMatcher:
         info = None
         if self.cfg.structure_ratio > 0:
             info = structure_information(gray, uv, self.cfg.win_size, self.cfg.structure_ratio)
-        return Observations(ids, uv, np.ones(len(ids)), info, appearance)
+        st = structure_tensor(gray, uv, self.cfg.win_size) if self.cfg.structure_tensor \
+            else None
+        return Observations(ids, uv, np.ones(len(ids)), info, appearance, st)
 
     def _normalise(self, gray: np.ndarray) -> np.ndarray:
         """Global gain and offset normalisation (mean 128, std 48): Lucas-Kanade assumes
