@@ -594,7 +594,8 @@ def _anchored_ba() -> Config:
     run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
     1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows."""
     cfg = _anchored()
-    # 300: 3.5 s in finish() and 6 MiB of history (640x480); 1,000 frames took 80 s.
+    # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
+    # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
                                  final_huber_px=0.3)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
