@@ -106,6 +106,19 @@ def _rotation_error_deg(T_true, T_est):
     return float(np.max(errs))
 
 
+def _anchored_ba_on_turns(seed, **sequence_kw):
+    """``(odometry, finish() result, ground truth)`` of ``anchored_ba`` on the generator's
+    rotation-heavy walk (90 frames at 640x480; ``rates=`` for other rates)."""
+    from mambavo.data.synthetic import make_sequence
+
+    seq = make_sequence(seed, 90, width=640, height=480, motion="rotation", scene="boxes",
+                        noise=1.0, **sequence_kw)
+    odo = Odometry(camera=seq.camera, preset="anchored_ba")
+    for f in seq:
+        odo.track(f.image, f.timestamp)
+    return odo, odo.finish(), seq.ground_truth
+
+
 def test_refine_poses_recovers_known_poses_from_a_perturbed_start():
     T, X, start = _scene()
     init = _perturbed(T)
@@ -327,16 +340,9 @@ def test_finish_refines_the_trajectory_and_leaves_the_tracked_poses_alone():
 def test_anchored_ba_is_within_1_percent_on_the_fr360_rate_walk_at_640x480():
     """The rotation-heavy walk at TUM fr1/360's rates, seed 8 at 640x480: the anchored
     tracker 1.41 %, with the final BA 0.31 % of the path (session 15; README)."""
-    from mambavo.data.synthetic import make_sequence
     from mambavo.eval import ate
 
-    seq = make_sequence(8, 90, width=640, height=480, motion="rotation", scene="boxes",
-                        noise=1.0, rates=(0.21, 0.73, 0.3))
-    odo = Odometry(camera=seq.camera, preset="anchored_ba")
-    for f in seq:
-        odo.track(f.image, f.timestamp)
-    res = odo.finish()
-    gt = seq.ground_truth
+    _, res, gt = _anchored_ba_on_turns(8, rates=(0.21, 0.73, 0.3))
     assert res.placed.all()
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
     assert res.stats.get("top_ups", 0) == 0      # 15-19 px per frame: no top-up
@@ -347,16 +353,9 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
     640x480: the tracker bootstraps only at frame 63 (reference 50) and, without the
     top-up and the global starts, places 40 of 90 frames (14.3 %); with them the final BA
     places all 90, from its global start, 0.51 % of the path (session 17; README)."""
-    from mambavo.data.synthetic import make_sequence
     from mambavo.eval import ate
 
-    seq = make_sequence(0, 90, width=640, height=480, motion="rotation", scene="boxes",
-                        noise=1.0)
-    odo = Odometry(camera=seq.camera, preset="anchored_ba")
-    for f in seq:
-        odo.track(f.image, f.timestamp)
-    res = odo.finish()
-    gt = seq.ground_truth
+    _, res, gt = _anchored_ba_on_turns(0)
     assert res.stats["top_ups"] > 0
     assert res.placed.all() and not res.not_placed
     assert res.stats["final_ba"]["frames"] == 90
@@ -444,7 +443,6 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
     from dataclasses import replace
 
     import mambavo.odometry as odometry_module
-    from mambavo.data.synthetic import make_sequence
     from mambavo.eval import Trajectory, ate
 
     inputs = []
@@ -455,14 +453,8 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
         return real(history, T_cw, K, cfg)
 
     monkeypatch.setattr(odometry_module, "refine_poses", spy)
-    seq = make_sequence(3, 90, width=640, height=480, motion="rotation", scene="boxes",
-                        noise=1.0)
-    odo = Odometry(camera=seq.camera, preset="anchored_ba")
+    odo, res, gt = _anchored_ba_on_turns(3)
     assert odo.config.frontend.structure_tensor and odo.config.final_ba.final_huber_px == 0.3
-    for f in seq:
-        odo.track(f.image, f.timestamp)
-    res = odo.finish()
-    gt = seq.ground_truth
     assert res.placed.all()
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
     history, T_cw, K, cfg = inputs[-1]

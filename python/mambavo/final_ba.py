@@ -475,10 +475,12 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         T = from_pose7(np.asarray(r.poses_cw))
         if not np.all(np.isfinite(T)):
             return "not finite"
-        if start == "tracker" and not r.final_cost <= r.initial_cost:
+        if start != "tracker":
+            return None
+        if not r.final_cost <= r.initial_cost:
             return "cost rose"
-        turned = rotation_angle_deg(T[:, :3, :3], T_start[:, :3, :3])
-        if start == "tracker" and np.max(turned) > _MAX_ROTATION_CHANGE_DEG:
+        if np.max(rotation_angle_deg(T[:, :3, :3], T_start[:, :3, :3])) > \
+                _MAX_ROTATION_CHANGE_DEG:
             return "turned"
         return None
 
@@ -493,17 +495,14 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             res, T_start, start = cand
     res_initial, iterations = float(res.initial_cost), int(res.iterations)
     final_huber = float(cfg.final_huber_px or cfg.huber_px)
-    if final_huber != cfg.huber_px and cfg.final_iterations > 0:
-        # The winner's minimum, refined under the tighter kernel from where it stopped.
+    retuned = final_huber != cfg.huber_px
+    if cfg.final_iterations > 0 and (retuned or str(res.status) == "max_iterations"):
+        # The winner goes on from where it stopped (its poses and inverse depths), under
+        # the tighter kernel when one is set; costs under another kernel do not compare,
+        # so then only the solve's own checks decide.
         more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
                      cfg.final_iterations, huber=final_huber)
-        if why_not(more, T_start, start) is None:
-            res, iterations = more, iterations + int(more.iterations)
-    elif cfg.final_iterations > 0 and str(res.status) == "max_iterations":
-        # The winner goes on from where it stopped (its poses and inverse depths).
-        more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
-                     cfg.final_iterations)
-        if why_not(more, T_start, start) is None and not better(res, more):
+        if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
             res, iterations = more, iterations + int(more.iterations)
     out.initial_cost, out.final_cost = float(res_initial), float(res.final_cost)
     out.iterations = iterations

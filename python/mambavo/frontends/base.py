@@ -119,7 +119,8 @@ def structure_tensor(gray: np.ndarray, uv: np.ndarray, win: int) -> np.ndarray:
     grey levels per pixel) over the ``win`` x ``win`` window at each pixel ``uv`` (rounded;
     the image's border replicated). Lucas-Kanade's estimate of a window's shift has
     covariance ``sigma^2 / win^2 M^-1`` for image noise ``sigma``: low texture and edges
-    are unsure. Only the windows are read (a whole-image filter took 10x longer)."""
+    are unsure. Only the windows are read (about as fast as whole-image Scharr and box
+    filters for 600 windows at 640x480, measured on a loaded box)."""
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     if len(uv) == 0:
         return np.zeros((0, 3))
