@@ -296,7 +296,9 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
                                  dict(appearance_ratio=0.5), dict(iterations=0),
                                  dict(min_views=1), dict(huber_px=0.0),
                                  dict(global_start=1), dict(final_huber_px=-0.3),
-                                 dict(final_huber_px=float("nan"))])
+                                 dict(final_huber_px=float("nan")),
+                                 dict(track_cauchy_px=-0.1),
+                                 dict(track_cauchy_px=float("nan"))])
 def test_bad_final_ba_config_is_rejected(bad):
     with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
         Config(final_ba=FinalBAConfig(**bad))
@@ -420,6 +422,41 @@ def test_structure_tensors_weigh_the_final_ba_by_lucas_kanade_s_covariance():
     assert errors["structure"] < 0.7 * errors["alike"], errors
 
 
+def test_tracks_that_jump_and_stay_off_are_weighed_down_track_by_track():
+    """A fifth of the tracks jump 0.8 px along x four frames after their anchor and stay
+    there (what KLT's bad tracks do on the 2.2 rad/s preset: about 0.3 px off, then a
+    0.5 px step; their appearance is normal, so nothing leaves them out). The per-track
+    Cauchy reweighting (``track_cauchy_px``) recovers the centres much better than Huber
+    alone, near the solve without those tracks; on clean tracks it changes little."""
+    T, X, start = _scene(seed=8, points=500)
+    rng = np.random.default_rng(9)
+    jumper = rng.random(len(X)) < 0.2
+    clean = _observe(T, X, start, noise=0.05, seed=10)
+    jumped = []
+    for k, obs in enumerate(clean):
+        # Coherent, as the real ones are (along the image motion): random ones average out.
+        off = jumper[obs.ids] & (k - start[obs.ids] >= 4)
+        jumped.append(Observations(obs.ids, obs.uv + off[:, None] * np.array([0.8, 0.0]),
+                                   obs.weights, appearance=obs.appearance))
+    init = _perturbed(T, seed=11, rot_deg=0.2, trans=0.01)
+    huber = FinalBAConfig(frames=1000, iterations=100, final_huber_px=0.3,
+                          final_iterations=100)
+    cauchy = FinalBAConfig(frames=1000, iterations=100, final_huber_px=0.3,
+                           final_iterations=100, track_cauchy_px=0.1)
+    res = {name: refine_poses(_history(obs), init, K, cfg)
+           for name, obs, cfg in (("huber", jumped, huber), ("cauchy", jumped, cauchy),
+                                  ("clean huber", clean, huber),
+                                  ("clean cauchy", clean, cauchy))}
+    for r in res.values():
+        assert sorted(r.T_cw) == list(range(len(T))), r.summary()
+    assert res["cauchy"].reweighted == 3 and res["huber"].reweighted == 0
+    err = {name: _centre_error(T, r.T_cw) for name, r in res.items()}
+    # Measured: 3.19 / 1.49 mm, clean 1.03 / 1.00 mm.
+    assert err["cauchy"] < 0.6 * err["huber"], err
+    assert err["cauchy"] < 1.7 * err["clean huber"], err
+    assert err["clean cauchy"] < 1.1 * err["clean huber"], err
+
+
 def test_the_history_keeps_structure_tensors_and_nan_where_not_measured():
     h = TrackHistory(10)
     m = np.array([[4.0, 1.0, 0.5], [2.0, 2.0, 0.0]])
@@ -433,17 +470,11 @@ def test_the_history_keeps_structure_tensors_and_nan_where_not_measured():
         Observations(np.array([1, 2]), np.zeros((2, 2)), np.ones(2), structure=np.ones((2, 2)))
 
 
-def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_percent(
-        monkeypatch):
-    """Seed 3 of the 2.2 rad/s preset at 640x480, 0.27 % of the path with ``anchored_ba``:
-    the final BA weighs each observation by its window's structure tensor
-    (``frontend.structure_tensor``) and refines its winner under ``final_huber_px``
-    (0.3 px). The same tracks weighed alike end at 1.34 %, and without the refinement
-    at 1.88 % (session 17; README)."""
-    from dataclasses import replace
-
+def _turns_and_final_ba_inputs(seed, monkeypatch):
+    """``(odometry, finish() result, ground truth, refine_poses inputs)`` of
+    :func:`_anchored_ba_on_turns`: the inputs (history, T_cw, K, config) let a test solve
+    the same tracks again under other settings (the tracker does not depend on them)."""
     import mambavo.odometry as odometry_module
-    from mambavo.eval import Trajectory, ate
 
     inputs = []
     real = odometry_module.refine_poses
@@ -453,21 +484,58 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
         return real(history, T_cw, K, cfg)
 
     monkeypatch.setattr(odometry_module, "refine_poses", spy)
-    odo, res, gt = _anchored_ba_on_turns(3)
+    odo, res, gt = _anchored_ba_on_turns(seed)
+    return odo, res, gt, inputs[-1]
+
+
+def _ate_of(r, gt):
+    """ATE (Sim(3)) of a refine_poses result over every frame, relative to the path."""
+    from mambavo.eval import Trajectory, ate
+
+    assert len(r.T_cw) == len(gt), r.summary()
+    T_wc = np.linalg.inv(np.array([r.T_cw[i] for i in range(len(gt))]))
+    return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
+
+
+def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_percent(
+        monkeypatch):
+    """Seed 3 of the 2.2 rad/s preset at 640x480, 0.21 % of the path with ``anchored_ba``:
+    the final BA weighs each observation by its window's structure tensor
+    (``frontend.structure_tensor``) and refines its winner under ``final_huber_px``
+    (0.3 px). Without the track reweighting 0.27 %; the same tracks weighed alike then
+    end at 1.34 %, and without the refinement at 1.88 % (session 17; README)."""
+    from dataclasses import replace
+
+    from mambavo.eval import ate
+
+    odo, res, gt, (history, T_cw, K, cfg) = _turns_and_final_ba_inputs(3, monkeypatch)
     assert odo.config.frontend.structure_tensor and odo.config.final_ba.final_huber_px == 0.3
     assert res.placed.all()
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
-    history, T_cw, K, cfg = inputs[-1]
     alike = TrackHistory(history.max_frames)
     for i, ids, uv, app, st in history.frames():
         assert np.all(np.isfinite(st))            # KLT measured every observation
         alike.add(i, Observations(ids, uv.astype(np.float64), np.ones(len(ids)),
                                   appearance=app.astype(np.float64)))
+    huber = replace(cfg, track_cauchy_px=0.0)
+    assert _ate_of(refine_poses(history, T_cw, K, huber), gt) < 0.01
+    assert _ate_of(refine_poses(alike, T_cw, K, huber), gt) > 0.011
+    assert _ate_of(refine_poses(history, T_cw, K, replace(huber, final_huber_px=0.0)),
+                   gt) > 0.015
 
-    def ate_of(r):
-        assert len(r.T_cw) == len(gt), r.summary()
-        T_wc = np.linalg.inv(np.array([r.T_cw[i] for i in range(len(gt))]))
-        return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
 
-    assert ate_of(real(alike, T_cw, K, cfg)) > 0.011
-    assert ate_of(real(history, T_cw, K, replace(cfg, final_huber_px=0.0))) > 0.015
+def test_the_track_reweighting_brings_a_2_2_rad_s_run_within_1_percent(monkeypatch):
+    """Seed 1 of the 2.2 rad/s preset at 640x480: 0.79 % of the path with ``anchored_ba``
+    and its per-track Cauchy reweighting (``track_cauchy_px`` 0.1 px), 1.18 % on the same
+    tracks without it (session 18; README)."""
+    from dataclasses import replace
+
+    from mambavo.eval import ate
+
+    odo, res, gt, (history, T_cw, K, cfg) = _turns_and_final_ba_inputs(1, monkeypatch)
+    assert odo.config.final_ba.track_cauchy_px == 0.1
+    assert res.placed.all() and res.stats["final_ba"]["reweighted"] == 3
+    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.009
+    without = refine_poses(history, T_cw, K, replace(cfg, track_cauchy_px=0.0))
+    assert without.reweighted == 0
+    assert _ate_of(without, gt) > 0.011

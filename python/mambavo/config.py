@@ -406,13 +406,19 @@ class FinalBAConfig:
     #: longer count in full. Solved under the tight kernel from the start, the same
     #: problem ends in other minima (fr1/360-rate seed 8: 4.7 % instead of 0.3 %).
     final_huber_px: float = 0.0
+    #: Then a few rounds of reweighting each track by a Cauchy kernel of this scale
+    #: (pixels) on its RMS residual (0: off). A KLT track that goes wrong mostly jumps
+    #: about half a pixel a few frames after its anchor and stays there, consistent with
+    #: itself: under Huber it still pulls with a constant force, under this its weight
+    #: falls as its residual grows (``mambavo.final_ba``).
+    track_cauchy_px: float = 0.0
 
     def validate(self) -> None:
         _integers(self, "frames", "iterations", "min_views", "final_iterations")
         _non_negative(self, "final_iterations")
         _check(isinstance(self.global_start, bool), "final_ba.global_start",
                "a bool", self.global_start)
-        _non_negative(self, "frames", "appearance_ratio", "final_huber_px")
+        _non_negative(self, "frames", "appearance_ratio", "final_huber_px", "track_cauchy_px")
         _positive(self, "iterations", "huber_px")
         _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
                self.frames)
@@ -592,12 +598,14 @@ def _anchored_ba() -> Config:
     640x480, mixed at 320x240 (README, accuracy). Session 17, with the 0.3 px refinement:
     7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
     run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
-    1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows."""
+    1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
+    with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 59 of the
+    62 synthetic runs."""
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
-                                 final_huber_px=0.3)
+                                 final_huber_px=0.3, track_cauchy_px=0.1)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
     cfg.init.top_up_tracks = 600
     # The final BA weighs each observation by its window's structure tensor.

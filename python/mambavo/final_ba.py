@@ -34,6 +34,13 @@ Where the front end measured each observation's structure tensor M (``Observatio
 structure``; KLT with ``frontend.structure_tensor``, on in ``anchored_ba``) every solve
 weighs the observation by it: Lucas-Kanade's estimate has covariance proportional to
 M^-1, so a window of low texture (a tile's plain interior) or on an edge counts less.
+
+With ``track_cauchy_px`` the solution is then reweighed track by track, a few rounds of
+iteratively reweighted least squares of a Cauchy kernel on each track's RMS residual: a
+KLT track that goes wrong mostly jumps, a few observations after its anchor, to a place
+about half a pixel off and stays there (consistent with itself, so no single residual is
+large), and under Huber such a track still pulls with a constant force. Weighing the
+whole track down as its residual grows makes its influence redescend to zero.
 """
 
 from __future__ import annotations
@@ -62,6 +69,9 @@ _MAX_ROTATION_CHANGE_DEG = 5.0
 _MIN_ACTIVE = 0.8
 #: Fewer points than this do not hold a frame's six degrees of freedom well.
 _MIN_POINTS_PER_FRAME = 12
+#: Rounds of the per-track reweighting (``FinalBAConfig.track_cauchy_px``); measured on the
+#: 2.2 rad/s preset, the poses move by little after the second.
+_REWEIGHT_ROUNDS = 3
 
 
 @dataclass
@@ -146,13 +156,16 @@ class FinalBAResult:
     edges: int = 0
     left_out: int = 0          # observations left out for their appearance
     initial_cost: float = float("nan")  # the winning solve's, at its start (huber_px)
-    final_cost: float = float("nan")    # at its end (under final_huber_px when that ran)
+    final_cost: float = float("nan")    # at its end (final_huber_px, track weights: the
+                                        # last stage's)
     iterations: int = 0                 # the winner's, its further iterations included
+    reweighted: int = 0                 # rounds of track reweighting accepted
 
     def summary(self) -> Dict[str, object]:
         return dict(status=self.status, frames=self.frames, points=self.points,
                     edges=self.edges, left_out=self.left_out, iterations=self.iterations,
-                    initial_cost=self.initial_cost, final_cost=self.final_cost)
+                    initial_cost=self.initial_cost, final_cost=self.final_cost,
+                    reweighted=self.reweighted)
 
 
 def _host_depth(b_host: np.ndarray, b_other: np.ndarray, T_host: np.ndarray,
@@ -265,6 +278,32 @@ def _window_information(structure: np.ndarray) -> Optional[np.ndarray]:
     info[ok] = structure[ok] / scale
     info[ok, :2] += 0.01
     return info
+
+
+def _whitened_squares(r, info: Optional[np.ndarray]) -> np.ndarray:
+    """r^T I r per edge of solve ``r`` (I: ``info``'s 2x2 information; None: identity)."""
+    e = np.asarray(r.residuals, np.float64)
+    if info is None:
+        return np.sum(e ** 2, axis=1)
+    return info[:, 0] * e[:, 0] ** 2 + info[:, 1] * e[:, 1] ** 2 \
+        + 2.0 * info[:, 2] * e[:, 0] * e[:, 1]
+
+
+def _track_weights(r, info: Optional[np.ndarray], point: np.ndarray, n_points: int,
+                   cauchy_px: float) -> Optional[np.ndarray]:
+    """Per edge, its track's Cauchy weight ``1 / (1 + s / c^2)`` at solve ``r``, ``s`` the
+    mean whitened squared residual of the track's active edges and ``c`` = ``cauchy_px``
+    (the IRLS weight of the Cauchy loss on the track's RMS residual), relative to the
+    median active edge's (the Huber threshold stays in pixels of a typical track).
+    ``None`` when no edge is active."""
+    active = np.asarray(r.active, bool)
+    if not active.any():
+        return None
+    sq = np.where(active, _whitened_squares(r, info), 0.0)
+    n = np.bincount(point, weights=active.astype(np.float64), minlength=n_points)
+    mean_sq = np.bincount(point, weights=sq, minlength=n_points) / np.maximum(n, 1.0)
+    w = (1.0 / (1.0 + mean_sq / cauchy_px ** 2))[point]
+    return w / float(np.median(w[active]))
 
 
 def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
@@ -381,7 +420,9 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     and the centres and points they make linear (:mod:`mambavo.global_start`). The one
     with the lower cost on the edges both keep (the solver masks those of points behind a
     camera) wins, and goes on for ``cfg.final_iterations``: under ``cfg.final_huber_px``
-    when that is set, otherwise only when it stopped at ``cfg.iterations``. The global
+    when that is set, otherwise only when it stopped at ``cfg.iterations``; then, with
+    ``cfg.track_cauchy_px``, for a few rounds with each track reweighed by its residual
+    (a round whose solve would be refused ends them). The global
     solve's gauge is set to the tracker's: the first frame held at its pose and the scale
     set back, or (the first frame not placed by the tracker) a similarity onto the placed
     frames.
@@ -407,8 +448,6 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         return out
     rows, frame, track, pix, structure = problem
     info = _window_information(structure)
-    weights = {} if info is None else dict(
-        weights=np.ascontiguousarray(info[:, :2]), weights_xy=np.ascontiguousarray(info[:, 2]))
     # Host: the first frame that sees the point (edges are in frame order).
     _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
     # The last view: the first occurrence in the reversed edges (same sorted track order).
@@ -421,7 +460,14 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     out.frames, out.points, out.edges = len(rows), n_points, len(track)
 
     def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations,
-              huber: float = cfg.huber_px):
+              huber: float = cfg.huber_px, track_weights: Optional[np.ndarray] = None):
+        """One solve; ``track_weights`` (per edge) scale the edges' information."""
+        weights = {}
+        if info is not None or track_weights is not None:
+            m = np.tile(np.array([1.0, 1.0, 0.0]), (len(track), 1)) if info is None else info
+            m = m if track_weights is None else m * track_weights[:, None]
+            weights = dict(weights=np.ascontiguousarray(m[:, :2]),
+                           weights_xy=np.ascontiguousarray(m[:, 2]))
         return bundle_adjust(np.array([to_pose7(T) for T in T_start]), K,
                              point.astype(np.int64), frame, pix, n_fixed=1, **weights,
                              huber=float(huber), inverse_depth=inv_depth,
@@ -444,12 +490,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
 
     def edge_costs(r) -> np.ndarray:
         """0.5 rho(r^T I r) per edge (Huber on the whitened residual, as the solver's)."""
-        e = np.asarray(r.residuals, np.float64)
-        if info is None:
-            sq = np.sum(e ** 2, axis=1)
-        else:
-            sq = info[:, 0] * e[:, 0] ** 2 + info[:, 1] * e[:, 1] ** 2 \
-                + 2.0 * info[:, 2] * e[:, 0] * e[:, 1]
+        sq = _whitened_squares(r, info)
         return 0.5 * np.where(sq <= k2, sq, 2.0 * np.sqrt(k2 * sq) - k2)
 
     def better(a, b) -> bool:
@@ -504,6 +545,20 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
                      cfg.final_iterations, huber=final_huber)
         if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
             res, iterations = more, iterations + int(more.iterations)
+    if cfg.track_cauchy_px > 0:
+        for _ in range(_REWEIGHT_ROUNDS):
+            # Each round from the unweighted information and the latest residuals (IRLS);
+            # costs under other weights do not compare, so the solve's own checks decide.
+            w = _track_weights(res, info, point, n_points, float(cfg.track_cauchy_px))
+            if w is None:
+                break
+            more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
+                         cfg.final_iterations or cfg.iterations, huber=final_huber,
+                         track_weights=w)
+            if why_not(more, T_start, start) is not None:
+                break
+            res, iterations = more, iterations + int(more.iterations)
+            out.reweighted += 1
     out.initial_cost, out.final_cost = float(res_initial), float(res.final_cost)
     out.iterations = iterations
     out.status = str(res.status) if start == "tracker" else f"{res.status} ({start} start)"
