@@ -457,6 +457,28 @@ def test_tracks_that_jump_and_stay_off_are_weighed_down_track_by_track():
     assert err["clean cauchy"] < 1.1 * err["clean huber"], err
 
 
+def test_track_weights_are_the_cauchy_weights_of_each_track_s_mean_residual():
+    from types import SimpleNamespace
+
+    from mambavo.final_ba import _track_weights
+
+    point = np.array([0, 0, 0, 1, 1, 1])
+    residuals = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
+                          [0.1, 0.0], [0.0, 0.1], [50.0, 50.0]])
+    active = np.array([True, True, True, True, True, False])   # the 50 px edge is masked
+    r = SimpleNamespace(residuals=residuals, active=active)
+    # Track 1: mean whitened square 0.01 over its active edges, c = 0.1 -> 1 / (1 + 1);
+    # relative to the median active edge's (track 0's 1).
+    np.testing.assert_allclose(_track_weights(r, None, point, 2, 0.1),
+                               [1, 1, 1, 0.5, 0.5, 0.5])
+    # A 2x2 information scales the squares: 4x the information, 4x the square.
+    info = np.tile([4.0, 4.0, 0.0], (6, 1))
+    np.testing.assert_allclose(_track_weights(r, info, point, 2, 0.1),
+                               [1, 1, 1, 0.2, 0.2, 0.2])
+    assert _track_weights(SimpleNamespace(residuals=residuals, active=np.zeros(6, bool)),
+                          None, point, 2, 0.1) is None
+
+
 def test_the_history_keeps_structure_tensors_and_nan_where_not_measured():
     h = TrackHistory(10)
     m = np.array([[4.0, 1.0, 0.5], [2.0, 2.0, 0.0]])

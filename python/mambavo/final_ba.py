@@ -295,7 +295,7 @@ def _track_weights(r, info: Optional[np.ndarray], point: np.ndarray, n_points: i
     mean whitened squared residual of the track's active edges and ``c`` = ``cauchy_px``
     (the IRLS weight of the Cauchy loss on the track's RMS residual), relative to the
     median active edge's (the Huber threshold stays in pixels of a typical track).
-    ``None`` when no edge is active."""
+    ``None`` when no edge is active or a weight is not finite."""
     active = np.asarray(r.active, bool)
     if not active.any():
         return None
@@ -303,7 +303,8 @@ def _track_weights(r, info: Optional[np.ndarray], point: np.ndarray, n_points: i
     n = np.bincount(point, weights=active.astype(np.float64), minlength=n_points)
     mean_sq = np.bincount(point, weights=sq, minlength=n_points) / np.maximum(n, 1.0)
     w = (1.0 / (1.0 + mean_sq / cauchy_px ** 2))[point]
-    return w / float(np.median(w[active]))
+    w /= float(np.median(w[active]))
+    return w if np.all(np.isfinite(w)) else None
 
 
 def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
