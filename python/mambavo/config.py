@@ -604,6 +604,7 @@ def _anchored_ba() -> Config:
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
+    # The track reweighting adds 20 iterations there (34 -> 54; session 18).
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
                                  final_huber_px=0.3, track_cauchy_px=0.1)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
