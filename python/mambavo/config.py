@@ -599,7 +599,7 @@ def _anchored_ba() -> Config:
     7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
     run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
     1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
-    with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 59 of the
+    with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 56 of the
     62 synthetic runs."""
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
