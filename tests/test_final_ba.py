@@ -297,7 +297,7 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
                                  dict(min_views=1), dict(huber_px=0.0),
                                  dict(global_start=1), dict(final_huber_px=-0.3),
                                  dict(final_huber_px=float("nan")),
-                                 dict(track_cauchy_px=-0.1),
+                                 dict(track_cauchy_px=-0.1), dict(reweigh_left_out=1),
                                  dict(track_cauchy_px=float("nan"))])
 def test_bad_final_ba_config_is_rejected(bad):
     with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
@@ -457,6 +457,41 @@ def test_tracks_that_jump_and_stay_off_are_weighed_down_track_by_track():
     assert err["clean cauchy"] < 1.1 * err["clean huber"], err
 
 
+def test_the_reweighting_takes_back_the_tracks_the_appearance_filter_left_out():
+    """``reweigh_left_out``: the tracks the appearance filter left out come back for the
+    reweighting rounds. Accurate ones flagged by their appearance add their information;
+    sliding ones (0.4 px more per frame) come back weighed down and do no harm."""
+    T, X, start = _scene(seed=12, points=800)
+    rng = np.random.default_rng(13)
+    flagged = rng.choice(len(X), size=len(X) // 2, replace=False)
+    init = _perturbed(T, seed=14, rot_deg=0.2, trans=0.01)
+    cfg = FinalBAConfig(frames=1000, iterations=100, final_huber_px=0.3,
+                        final_iterations=100, track_cauchy_px=0.1)
+    back = FinalBAConfig(**{**cfg.__dict__, "reweigh_left_out": True})
+    # Accurate tracks that only look unlike their anchor: half the points come back.
+    accurate = []
+    for obs in _observe(T, X, start, noise=0.1, seed=15):
+        app = np.where(np.isin(obs.ids, flagged), 6.0, 1.0)
+        accurate.append(Observations(obs.ids, obs.uv, obs.weights, appearance=app))
+    kept, taken = (refine_poses(_history(accurate), init, K, c) for c in (cfg, back))
+    for r in (kept, taken):
+        assert sorted(r.T_cw) == list(range(len(T))), r.summary()
+    assert kept.left_out > 0 and kept.reweighted == taken.reweighted == 3
+    e_kept, e_taken = _centre_error(T, kept.T_cw), _centre_error(T, taken.T_cw)
+    assert e_taken < 0.85 * e_kept, (e_kept, e_taken)
+    # Sliding tracks (the appearance model of _observe): they come back weighed down.
+    sliding = _observe(T, X, start, noise=0.1, seed=15, drift=flagged[: len(X) // 5])
+    kept, taken = (refine_poses(_history(sliding), init, K, c) for c in (cfg, back))
+    every = refine_poses(_history(sliding), init, K,
+                         FinalBAConfig(**{**cfg.__dict__, "appearance_ratio": 0.0,
+                                          "track_cauchy_px": 0.0}))
+    for r in (kept, taken, every):
+        assert sorted(r.T_cw) == list(range(len(T))), r.summary()
+    e_kept, e_taken, e_every = (_centre_error(T, r.T_cw) for r in (kept, taken, every))
+    # Measured: 1.25 / 1.06 / 1.29 mm.
+    assert e_taken < 1.1 * e_kept and e_taken < e_every, (e_kept, e_taken, e_every)
+
+
 def test_track_weights_are_the_cauchy_weights_of_each_track_s_mean_residual():
     from types import SimpleNamespace
 
@@ -547,7 +582,7 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
 
 
 def test_the_track_reweighting_brings_a_2_2_rad_s_run_within_1_percent(monkeypatch):
-    """Seed 1 of the 2.2 rad/s preset at 640x480: 0.79 % of the path with ``anchored_ba``
+    """Seed 1 of the 2.2 rad/s preset at 640x480: 0.85 % of the path with ``anchored_ba``
     and its per-track Cauchy reweighting (``track_cauchy_px`` 0.1 px), 1.18 % on the same
     tracks without it (session 18; README)."""
     from dataclasses import replace
@@ -561,3 +596,21 @@ def test_the_track_reweighting_brings_a_2_2_rad_s_run_within_1_percent(monkeypat
     without = refine_poses(history, T_cw, K, replace(cfg, track_cauchy_px=0.0))
     assert without.reweighted == 0
     assert _ate_of(without, gt) > 0.011
+
+
+def test_the_left_out_tracks_back_in_the_reweighting_bring_seed_9_within_1_percent(
+        monkeypatch):
+    """Seed 9 of the 2.2 rad/s preset at 640x480: 0.30 % of the path with ``anchored_ba``,
+    whose reweighting rounds take back the tracks the appearance filter left out
+    (``reweigh_left_out``); 1.01 % on the same tracks without them (session 18; README)."""
+    from dataclasses import replace
+
+    from mambavo.eval import ate
+
+    odo, res, gt, (history, T_cw, K, cfg) = _turns_and_final_ba_inputs(9, monkeypatch)
+    assert odo.config.final_ba.reweigh_left_out
+    assert res.placed.all() and res.stats["final_ba"]["left_out"] > 0
+    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.005
+    without = refine_poses(history, T_cw, K, replace(cfg, reweigh_left_out=False))
+    assert without.reweighted == 3
+    assert _ate_of(without, gt) > 0.0095

@@ -412,12 +412,17 @@ class FinalBAConfig:
     #: itself: under Huber it still pulls with a constant force, under this its weight
     #: falls as its residual grows (``mambavo.final_ba``).
     track_cauchy_px: float = 0.0
+    #: The reweighting rounds also take the tracks that ``appearance_ratio`` left out
+    #: (triangulated at the solution first): the filter keeps the choice between the
+    #: starts steady, the weights then keep a bad track from pulling.
+    reweigh_left_out: bool = False
 
     def validate(self) -> None:
         _integers(self, "frames", "iterations", "min_views", "final_iterations")
         _non_negative(self, "final_iterations")
-        _check(isinstance(self.global_start, bool), "final_ba.global_start",
-               "a bool", self.global_start)
+        for name in ("global_start", "reweigh_left_out"):
+            _check(isinstance(getattr(self, name), bool), f"final_ba.{name}", "a bool",
+                   getattr(self, name))
         _non_negative(self, "frames", "appearance_ratio", "final_huber_px", "track_cauchy_px")
         _positive(self, "iterations", "huber_px")
         _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
@@ -600,13 +605,15 @@ def _anchored_ba() -> Config:
     run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
     1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
     with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 56 of the
-    62 synthetic runs."""
+    62 synthetic runs; with the left-out tracks back in it (``reweigh_left_out``) 8 of 10,
+    and 9 of 10 at fr1/360's rates at 320x240."""
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
     # The track reweighting adds 20 iterations there (34 -> 54; session 18).
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
-                                 final_huber_px=0.3, track_cauchy_px=0.1)
+                                 final_huber_px=0.3, track_cauchy_px=0.1,
+                                 reweigh_left_out=True)
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
     cfg.init.top_up_tracks = 600
     # The final BA weighs each observation by its window's structure tensor.

@@ -46,8 +46,8 @@ whole track down as its residual grows makes its influence redescend to zero.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Deque, Dict, Optional
+from dataclasses import dataclass, field, replace
+from typing import Deque, Dict, NamedTuple, Optional
 
 import numpy as np
 
@@ -307,6 +307,50 @@ def _track_weights(r, info: Optional[np.ndarray], point: np.ndarray, n_points: i
     return w if np.all(np.isfinite(w)) else None
 
 
+class _Edges(NamedTuple):
+    """One solve's problem: per edge its row, point, pixel and information (``info``
+    None: identity); per point its host row and host pixel."""
+    frame: np.ndarray
+    point: np.ndarray
+    pix: np.ndarray
+    info: Optional[np.ndarray]
+    host: np.ndarray
+    host_pixels: np.ndarray
+    n_points: int
+
+
+def _edge_problem(frame: np.ndarray, track: np.ndarray, pix: np.ndarray,
+                  structure: np.ndarray):
+    """``(_Edges, first edge, last edge)`` per point; points are the sorted track ids
+    and the host is the first row that sees one (edges are in row order)."""
+    _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
+    # The last view: the first occurrence in the reversed edges (same sorted track order).
+    last_edge = len(track) - 1 - np.unique(track[::-1], return_index=True)[1]
+    return (_Edges(frame, point, pix, _window_information(structure), frame[first_edge],
+                   pix[first_edge], len(first_edge)), first_edge, last_edge)
+
+
+def _with_left_out(rows, cfg: FinalBAConfig, T: np.ndarray, solved: _Edges,
+                   solved_ids: np.ndarray, inverse_depth: np.ndarray, K):
+    """The problem over the same rows with the tracks the appearance filter left out
+    back in, and its starting inverse depths: a solved point keeps its own, a returning
+    one is triangulated (first and last view) with the poses ``T``. ``None`` when the
+    rows would change."""
+    full = _edges(rows, replace(cfg, appearance_ratio=0.0), FinalBAResult())
+    if full is None or [r[0] for r in full[0]] != [r[0] for r in rows]:
+        return None
+    _, frame, track, pix, structure = full
+    edges, first, last = _edge_problem(frame, track, pix, structure)
+    ids = track[first]
+    depth = _host_depth(bearings(pix[first], K), bearings(pix[last], K), T[edges.host],
+                        T[frame[last]])
+    inv = _start_inverse_depths(depth)
+    k = np.clip(np.searchsorted(solved_ids, ids), 0, len(solved_ids) - 1)
+    same = (solved_ids[k] == ids) & (solved.host[k] == edges.host)
+    inv[same] = inverse_depth[k[same]]
+    return edges, inv
+
+
 def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
     """Starting inverse depths from depths ``z`` (NaN or <= 0 where not triangulated):
     little parallax triangulates poorly, so depths missing or more than 20x off the
@@ -448,32 +492,30 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     if problem is None:
         return out
     rows, frame, track, pix, structure = problem
-    info = _window_information(structure)
-    # Host: the first frame that sees the point (edges are in frame order).
-    _, first_edge, point = np.unique(track, return_index=True, return_inverse=True)
-    # The last view: the first occurrence in the reversed edges (same sorted track order).
-    last_edge = len(track) - 1 - np.unique(track[::-1], return_index=True)[1]
-    n_points = len(first_edge)
+    solved, first_edge, last_edge = _edge_problem(frame, track, pix, structure)
+    info, point, host, n_points = solved.info, solved.point, solved.host, solved.n_points
     if n_points < 10:
         out.status = "too_few_points"
         return out
-    host = frame[first_edge]
     out.frames, out.points, out.edges = len(rows), n_points, len(track)
 
     def solve(T_start: np.ndarray, inv_depth: np.ndarray, iterations: int = cfg.iterations,
-              huber: float = cfg.huber_px, track_weights: Optional[np.ndarray] = None):
-        """One solve; ``track_weights`` (per edge) scale the edges' information."""
+              huber: float = cfg.huber_px, track_weights: Optional[np.ndarray] = None,
+              p: _Edges = solved, n_fixed: int = 1):
+        """One solve of ``p``; ``track_weights`` (per edge) scale the edges' information,
+        the first ``n_fixed`` rows are held."""
         weights = {}
-        if info is not None or track_weights is not None:
-            m = np.tile(np.array([1.0, 1.0, 0.0]), (len(track), 1)) if info is None else info
+        if p.info is not None or track_weights is not None:
+            m = np.tile(np.array([1.0, 1.0, 0.0]), (len(p.point), 1)) if p.info is None \
+                else p.info
             m = m if track_weights is None else m * track_weights[:, None]
             weights = dict(weights=np.ascontiguousarray(m[:, :2]),
                            weights_xy=np.ascontiguousarray(m[:, 2]))
         return bundle_adjust(np.array([to_pose7(T) for T in T_start]), K,
-                             point.astype(np.int64), frame, pix, n_fixed=1, **weights,
-                             huber=float(huber), inverse_depth=inv_depth,
-                             point_hosts=host.astype(np.int64),
-                             host_pixels=pix[first_edge], max_iterations=int(iterations))
+                             p.point.astype(np.int64), p.frame, p.pix, n_fixed=n_fixed,
+                             **weights, huber=float(huber), inverse_depth=inv_depth,
+                             point_hosts=p.host.astype(np.int64), host_pixels=p.host_pixels,
+                             max_iterations=int(iterations))
 
     T0 = _tracker_start(rows, placed_ok, R_chain)
     solves = []          # (result, start poses, which start)
@@ -512,7 +554,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         """Why a solve is no candidate (None: it is one)."""
         if not np.isfinite(r.final_cost) or str(r.status) in ("degenerate", "no_progress"):
             return str(r.status)
-        if np.sum(r.active) < _MIN_ACTIVE * len(track):
+        if np.sum(r.active) < _MIN_ACTIVE * len(r.active):
             return f"{np.mean(r.active):.2f} active"
         T = from_pose7(np.asarray(r.poses_cw))
         if not np.all(np.isfinite(T)):
@@ -547,15 +589,28 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
             res, iterations = more, iterations + int(more.iterations)
     if cfg.track_cauchy_px > 0:
+        p = solved
+        if cfg.reweigh_left_out and out.left_out:
+            # The tracks the appearance filter left out come back, triangulated with the
+            # poses held: the filter keeps the starts' choice steady, the weights then
+            # keep a bad track from pulling.
+            grown = _with_left_out(rows, cfg, from_pose7(np.asarray(res.poses_cw)), solved,
+                                   track[first_edge], np.asarray(res.inverse_depth), K)
+            if grown is not None:
+                tri = solve(from_pose7(np.asarray(res.poses_cw)), grown[1], cfg.iterations,
+                            huber=final_huber, p=grown[0], n_fixed=len(rows))
+                if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
+                    p, res = grown[0], tri
+                    iterations += int(tri.iterations)
         for _ in range(_REWEIGHT_ROUNDS):
             # Each round from the unweighted information and the latest residuals (IRLS);
             # costs under other weights do not compare, so the solve's own checks decide.
-            w = _track_weights(res, info, point, n_points, float(cfg.track_cauchy_px))
+            w = _track_weights(res, p.info, p.point, p.n_points, float(cfg.track_cauchy_px))
             if w is None:
                 break
             more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
                          cfg.final_iterations or cfg.iterations, huber=final_huber,
-                         track_weights=w)
+                         track_weights=w, p=p)
             if why_not(more, T_start, start) is not None:
                 break
             res, iterations = more, iterations + int(more.iterations)
