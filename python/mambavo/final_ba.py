@@ -330,6 +330,14 @@ def _edge_problem(frame: np.ndarray, track: np.ndarray, pix: np.ndarray,
                    pix[first_edge], len(first_edge)), first_edge, last_edge)
 
 
+def _start_from_poses(p: _Edges, last_edge: np.ndarray, T: np.ndarray, K) -> np.ndarray:
+    """Starting inverse depths of ``p``'s points: the DLT of each point's host and last
+    views with the poses ``T`` (:func:`_start_inverse_depths` where that fails)."""
+    depth = _host_depth(bearings(p.host_pixels, K), bearings(p.pix[last_edge], K),
+                        T[p.host], T[p.frame[last_edge]])
+    return _start_inverse_depths(depth)
+
+
 def _with_left_out(rows, cfg: FinalBAConfig, T: np.ndarray, solved: _Edges,
                    solved_ids: np.ndarray, inverse_depth: np.ndarray, K):
     """The problem over the same rows with the tracks the appearance filter left out
@@ -342,9 +350,7 @@ def _with_left_out(rows, cfg: FinalBAConfig, T: np.ndarray, solved: _Edges,
     _, frame, track, pix, structure = full
     edges, first, last = _edge_problem(frame, track, pix, structure)
     ids = track[first]
-    depth = _host_depth(bearings(pix[first], K), bearings(pix[last], K), T[edges.host],
-                        T[frame[last]])
-    inv = _start_inverse_depths(depth)
+    inv = _start_from_poses(edges, last, T, K)
     k = np.clip(np.searchsorted(solved_ids, ids), 0, len(solved_ids) - 1)
     same = (solved_ids[k] == ids) & (solved.host[k] == edges.host)
     inv[same] = inverse_depth[k[same]]
@@ -520,9 +526,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     T0 = _tracker_start(rows, placed_ok, R_chain)
     solves = []          # (result, start poses, which start)
     if T0 is not None:
-        depth = _host_depth(bearings(pix[first_edge], K), bearings(pix[last_edge], K),
-                            T0[host], T0[frame[last_edge]])
-        solves.append((solve(T0, _start_inverse_depths(depth)), T0, "tracker"))
+        solves.append((solve(T0, _start_from_poses(solved, last_edge, T0, K)), T0, "tracker"))
     if R_chain is not None:
         first = rows[0][0]
         base = placed_ok[first] if first in placed_ok else np.eye(4)
