@@ -354,14 +354,16 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
     """The generator's rotation-heavy preset (2.2 rad/s yaw, 0.12 m/s), seed 0 at
     640x480: the tracker bootstraps only at frame 63 (reference 50) and, without the
     top-up and the global starts, places 40 of 90 frames (14.3 %); with them the final BA
-    places all 90, from its global start, 0.51 % of the path (session 17; README)."""
+    places all 90, 0.42-0.51 % of the path (sessions 17-19; README). Which start wins
+    depends on the box's tracks: the global one on session 17's, the tracker's (its
+    unplaced frames turned by the chained rotations) on session 19's."""
     from mambavo.eval import ate
 
     _, res, gt = _anchored_ba_on_turns(0)
     assert res.stats["top_ups"] > 0
     assert res.placed.all() and not res.not_placed
     assert res.stats["final_ba"]["frames"] == 90
-    assert res.stats["final_ba"]["status"].endswith("(global start)")
+    assert not res.stats["final_ba"]["status"].startswith("refused")
     assert res.stats["final_ba"]["placed_frames"] > 0     # the tracker had left them out
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
 
@@ -598,19 +600,72 @@ def test_the_track_reweighting_brings_a_2_2_rad_s_run_within_1_percent(monkeypat
     assert _ate_of(without, gt) > 0.011
 
 
-def test_the_left_out_tracks_back_in_the_reweighting_bring_seed_9_within_1_percent(
+def _captured_turns():
+    """``(history, T_cw, K, ground truth)``: the final BA's inputs of an ``anchored_ba``
+    run on the 2.2 rad/s preset's seed 6 at 640x480 (``python benches/final_ba_inputs.py
+    capture --seed 6``, session 19). The tracker's output on these sequences depends on
+    the CPU (OpenCV's IPP kernels take another code path per instruction set, and on
+    turning motion a last-bit difference grows into other tracks: session 18's box and
+    this one's gave 0.30 and 0.88 % on seed 9); the final BA on fixed tracks does not."""
+    from pathlib import Path
+
+    from mambavo.eval import Trajectory
+
+    with np.load(Path(__file__).parent / "data" / "final_ba_turns_seed6.npz",
+                 allow_pickle=False) as f:
+        a = {k: f[k] for k in f.files}
+    T_cw = {int(k): T for k, T in zip(a["T_keys"], a["T_cw"])}
+    return (TrackHistory.from_arrays(a), T_cw, a["K"],
+            Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
+
+
+def test_track_history_round_trips_through_arrays():
+    history, _, _, _ = _captured_turns()
+    back = TrackHistory.from_arrays(history.to_arrays())
+    assert back.max_frames == history.max_frames and len(back) == len(history) == 90
+    for a, b in zip(history.frames(), back.frames()):
+        assert a[0] == b[0]
+        for x, y in zip(a[1:], b[1:]):
+            np.testing.assert_array_equal(x, y)
+    arrays = history.to_arrays()
+    arrays["counts"] = arrays["counts"] + 1
+    with pytest.raises(ValueError, match="counts"):
+        TrackHistory.from_arrays(arrays)
+
+
+def test_captured_turns_a_solve_s_masked_share_counts_only_edges_that_can_be_active(
         monkeypatch):
-    """Seed 9 of the 2.2 rad/s preset at 640x480: 0.30 % of the path with ``anchored_ba``,
-    whose reweighting rounds take back the tracks the appearance filter left out
-    (``reweigh_left_out``); 1.01 % on the same tracks without them (session 18; README)."""
+    """Seed 6 of the 2.2 rad/s preset (captured tracks): the solve from the tracker's
+    start sends far points behind a camera, and with them 8 % of the edges leave the
+    problem. Counted over every edge that makes 0.799 active, refused by the fifth that
+    ``_MIN_ACTIVE`` allows (the pipeline then kept the tracker's 7.6 %); counted over the
+    edges that can be active (a point's own host observation never is) it is 0.90, and
+    the final BA ends at 0.86 % of the path (session 19)."""
     from dataclasses import replace
 
-    from mambavo.eval import ate
+    import mambavo.final_ba as final_ba
 
-    odo, res, gt, (history, T_cw, K, cfg) = _turns_and_final_ba_inputs(9, monkeypatch)
-    assert odo.config.final_ba.reweigh_left_out
-    assert res.placed.all() and res.stats["final_ba"]["left_out"] > 0
-    assert ate(gt, res.trajectory).rmse / gt.path_length < 0.005
-    without = refine_poses(history, T_cw, K, replace(cfg, reweigh_left_out=False))
-    assert without.reweighted == 3
-    assert _ate_of(without, gt) > 0.0095
+    history, T_cw, K, gt = _captured_turns()
+    cfg = Config.from_preset("anchored_ba").final_ba
+    solves = []
+    real = final_ba.bundle_adjust
+
+    def spy(*args, **kw):
+        solves.append((kw["point_hosts"], args[2], args[3], real(*args, **kw)))
+        return solves[-1][-1]
+
+    monkeypatch.setattr(final_ba, "bundle_adjust", spy)
+    r = refine_poses(history, T_cw, K, cfg)
+    monkeypatch.setattr(final_ba, "bundle_adjust", real)
+    assert r.status == "converged" and r.reweighted == 3, r.summary()
+    assert _ate_of(r, gt) < 0.01
+    host, edge_points, edge_frames, first = solves[0]          # the tracker's start
+    active = np.asarray(first.active, bool)
+    informative = edge_frames != host[edge_points]
+    assert np.mean(active) < final_ba._MIN_ACTIVE < np.mean(active[informative])
+    assert not active[~informative].any()
+    # The left-out tracks and the reweighting both matter on these tracks.
+    assert _ate_of(refine_poses(history, T_cw, K, replace(cfg, reweigh_left_out=False)),
+                   gt) > 0.02
+    assert _ate_of(refine_poses(history, T_cw, K, replace(cfg, track_cauchy_px=0.0)),
+                   gt) > 0.02

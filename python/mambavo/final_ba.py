@@ -65,7 +65,8 @@ __all__ = ["TrackHistory", "FinalBAResult", "refine_poses"]
 #: solve went to another minimum and its result is refused.
 _MAX_ROTATION_CHANGE_DEG = 5.0
 #: A solve that masks more than a fifth of the edges (points gone behind a camera) is
-#: refused: its minimum is not the tracker's.
+#: refused: its minimum is not the tracker's. Counted over the edges that can be active:
+#: a point's observation in its own host frame never is (it carries no information).
 _MIN_ACTIVE = 0.8
 #: Fewer points than this do not hold a frame's six degrees of freedom well.
 _MIN_POINTS_PER_FRAME = 12
@@ -142,6 +143,36 @@ class TrackHistory:
         for i in self._order:
             f = self._frames[i]
             yield i, f.ids, f.uv, f.appearance, f.structure_or_unknown()
+
+    def to_arrays(self) -> Dict[str, np.ndarray]:
+        """The history as plain arrays (for ``np.savez``; :meth:`from_arrays` reads them
+        back): the frames' indices and observation counts, then every observation's track
+        id, pixel, appearance and structure, frame after frame."""
+        rows = list(self.frames())
+        cat = (lambda k, shape: np.concatenate([r[k] for r in rows]) if rows
+               else np.zeros(shape, np.float32))
+        return dict(max_frames=np.array(self.max_frames),
+                    frame_index=np.array([r[0] for r in rows], np.int64),
+                    counts=np.array([len(r[1]) for r in rows], np.int64),
+                    ids=cat(1, (0,)).astype(np.int64), uv=cat(2, (0, 2)),
+                    appearance=cat(3, (0,)), structure=cat(4, (0, 3)))
+
+    @classmethod
+    def from_arrays(cls, arrays) -> "TrackHistory":
+        """The history :meth:`to_arrays` wrote (any mapping of those arrays)."""
+        history = cls(int(arrays["max_frames"]))
+        ends = np.cumsum(np.asarray(arrays["counts"], np.int64))
+        if len(ends) and ends[-1] != len(arrays["ids"]):
+            raise ValueError(f"arrays: counts sum to {ends[-1]}, "
+                             f"but there are {len(arrays['ids'])} observations")
+        for index, a, b in zip(arrays["frame_index"], ends - arrays["counts"], ends):
+            st = np.asarray(arrays["structure"][a:b], np.float64)
+            history.add(int(index), Observations(
+                np.asarray(arrays["ids"][a:b], np.int64),
+                np.asarray(arrays["uv"][a:b], np.float64), np.ones(b - a),
+                appearance=np.asarray(arrays["appearance"][a:b], np.float64),
+                structure=None if np.all(np.isnan(st)) else st))
+        return history
 
 
 @dataclass
@@ -317,6 +348,13 @@ class _Edges(NamedTuple):
     host: np.ndarray
     host_pixels: np.ndarray
     n_points: int
+
+
+def _active_fraction(r, p: _Edges) -> float:
+    """The fraction of ``p``'s edges that can be active (not a point's own host
+    observation) that solve ``r`` kept."""
+    informative = p.frame != p.host[p.point]
+    return float(np.sum(np.asarray(r.active, bool) & informative) / max(np.sum(informative), 1))
 
 
 def _edge_problem(frame: np.ndarray, track: np.ndarray, pix: np.ndarray,
@@ -554,12 +592,13 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         both = a_on & b_on
         return float(np.sum(edge_costs(a)[both])) < float(np.sum(edge_costs(b)[both]))
 
-    def why_not(r, T_start: np.ndarray, start: str) -> Optional[str]:
-        """Why a solve is no candidate (None: it is one)."""
+    def why_not(r, T_start: np.ndarray, start: str, p: _Edges = solved) -> Optional[str]:
+        """Why a solve of ``p`` is no candidate (None: it is one)."""
         if not np.isfinite(r.final_cost) or str(r.status) in ("degenerate", "no_progress"):
             return str(r.status)
-        if np.sum(r.active) < _MIN_ACTIVE * len(r.active):
-            return f"{np.mean(r.active):.2f} active"
+        active = _active_fraction(r, p)
+        if active < _MIN_ACTIVE:
+            return f"{active:.2f} active"
         T = from_pose7(np.asarray(r.poses_cw))
         if not np.all(np.isfinite(T)):
             return "not finite"
@@ -615,7 +654,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
                          cfg.final_iterations or cfg.iterations, huber=final_huber,
                          track_weights=w, p=p)
-            if why_not(more, T_start, start) is not None:
+            if why_not(more, T_start, start, p) is not None:
                 break
             res, iterations = more, iterations + int(more.iterations)
             out.reweighted += 1
