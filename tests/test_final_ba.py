@@ -637,10 +637,11 @@ def test_captured_turns_a_solve_s_masked_share_counts_only_edges_that_can_be_act
         monkeypatch):
     """Seed 6 of the 2.2 rad/s preset (captured tracks): the solve from the tracker's
     start sends far points behind a camera, and with them 8 % of the edges leave the
-    problem. Counted over every edge that makes 0.799 active, refused by the fifth that
-    ``_MIN_ACTIVE`` allows (the pipeline then kept the tracker's 7.6 %); counted over the
-    edges that can be active (a point's own host observation never is) it is 0.90, and
-    the final BA ends at 0.86 % of the path (session 19)."""
+    problem. Counted over every edge that makes 0.799 active (28 edges of 49,337 short of
+    the fifth that ``_MIN_ACTIVE`` allows) and the global start's 0.789: both refused,
+    the pipeline then kept the tracker's 7.6 %. Counted over the edges that can be
+    active (a point's own host observation never is) it is 0.92, and the final BA ends
+    at 0.86 % of the path (session 19)."""
     from dataclasses import replace
 
     import mambavo.final_ba as final_ba
@@ -659,11 +660,11 @@ def test_captured_turns_a_solve_s_masked_share_counts_only_edges_that_can_be_act
     monkeypatch.setattr(final_ba, "bundle_adjust", real)
     assert r.status == "converged" and r.reweighted == 3, r.summary()
     assert _ate_of(r, gt) < 0.01
-    host, edge_points, edge_frames, first = solves[0]          # the tracker's start
-    active = np.asarray(first.active, bool)
-    informative = edge_frames != host[edge_points]
-    assert np.mean(active) < final_ba._MIN_ACTIVE < np.mean(active[informative])
-    assert not active[~informative].any()
+    for host, edge_points, edge_frames, solve in solves[:2]:   # tracker's, global start
+        active = np.asarray(solve.active, bool)
+        informative = edge_frames != host[edge_points]
+        assert np.mean(active) < final_ba._MIN_ACTIVE < 0.9 < np.mean(active[informative])
+        assert not active[~informative].any()
     # The left-out tracks and the reweighting both matter on these tracks.
     assert _ate_of(refine_poses(history, T_cw, K, replace(cfg, reweigh_left_out=False)),
                    gt) > 0.02
