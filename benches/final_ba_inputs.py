@@ -14,8 +14,8 @@ each ``--set`` of ``final_ba`` options, next to the preset's.
 
 Why offline: the tracker's output on the rotation presets depends on the CPU. OpenCV's
 IPP kernels (``cv2.ipp``) take another code path per instruction set, and a last-bit
-difference in the Lucas-Kanade pyramid grows, over 90 frames of turning, into other
-tracks. The final BA on a fixed set of tracks is ours (bit-identical across CPUs in Rust,
+difference in one of the calls of the KLT front end grows, over 90 frames of turning, into
+other tracks. The final BA on a fixed set of tracks is ours (bit-identical across CPUs in Rust,
 numpy's linear algebra around it) and repeatable, so its tests read captured inputs.
 """
 
