@@ -319,3 +319,45 @@ def test_klt_observations_carry_their_structure_tensor_when_asked(turning_seq):
     assert plain.make_keyframe().structure is None
     with pytest.raises(ValueError, match="structure_tensor"):
         Config.from_preset("anchored", frontend__structure_tensor=1)
+
+
+def test_klt_tracks_do_not_depend_on_opencv_s_ipp_kernels(turning_seq):
+    """IPP picks its code by instruction set; cv2.cornerSubPix's IPP path differs from
+    OpenCV's own by up to 3e-5 px, which on fast turns grew into other trajectories on
+    another CPU. The front end runs it without IPP (``corner_subpixel``): its tracks are
+    bit for bit the same with IPP on or off, and the caller's setting is kept."""
+    import cv2
+
+    from mambavo.frontends.base import corner_subpixel
+
+    seq, frames = turning_seq
+    grays = [cv2.cvtColor(f.image, cv2.COLOR_RGB2GRAY) for f in frames[:12]]
+    pts = cv2.goodFeaturesToTrack(grays[0], 300, 0.01, 8).astype(np.float32)
+    before = cv2.ipp.useIPP()
+    runs = []
+    try:
+        for ipp in (True, False):
+            cv2.ipp.setUseIPP(ipp)
+            # Without the wrapper IPP shows (this box: 3e-5 px on some corners); where the
+            # build has no IPP both runs are OpenCV's own and equal.
+            plain = cv2.cornerSubPix(grays[0], pts.copy(), (3, 3), (-1, -1),
+                                     (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+            wrapped = corner_subpixel(grays[0], pts.copy())
+            assert cv2.ipp.useIPP() == ipp                # the setting is restored
+            m = make_matcher(Config.from_preset("anchored_ba").frontend)
+            obs = []
+            for j, g in enumerate(grays):
+                obs.append(m.track(g, None))
+                m.accept()
+                if j % 3 == 0:
+                    m.make_keyframe()
+            runs.append((plain, wrapped, obs))
+    finally:
+        cv2.ipp.setUseIPP(before)
+    (_, w_on, obs_on), (p_off, w_off, obs_off) = runs
+    np.testing.assert_array_equal(w_on, w_off)
+    np.testing.assert_array_equal(w_off, p_off)
+    assert sum(len(o.ids) for o in obs_on) > 500
+    for a, b in zip(obs_on, obs_off):
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.uv, b.uv)

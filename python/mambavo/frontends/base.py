@@ -27,7 +27,8 @@ from typing import Optional, Protocol, runtime_checkable
 import numpy as np
 
 __all__ = ["Observations", "Matcher", "MotionHint", "empty_observations", "spread_mask",
-           "structure_information", "structure_tensor", "isotropic_information"]
+           "structure_information", "structure_tensor", "isotropic_information",
+           "corner_subpixel"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,28 @@ class MotionHint:
     homography: Optional[np.ndarray] = None
     ids: Optional[np.ndarray] = None
     uv: Optional[np.ndarray] = None
+
+
+def corner_subpixel(gray: np.ndarray, pts: np.ndarray, win: int = 3,
+                    iterations: int = 10, epsilon: float = 0.03) -> np.ndarray:
+    """``cv2.cornerSubPix`` of ``pts`` (N, 1, 2) float32 over a (2 win + 1)² window, with
+    OpenCV's IPP kernels off for the call. cornerSubPix is the one call of the front ends
+    whose IPP path differs from OpenCV's own (by up to 3e-5 px), and IPP picks its code
+    by instruction set (AVX2, AVX-512): on fast turns such a last-bit difference grows
+    into other tracks, so the same frames gave other trajectories on other CPUs (2.2
+    rad/s seed 9: 0.30 and 0.88 %; docs/odometry.md, item 17 (h)). Off, the tracks are
+    the same under every dispatch level tried. The setting is per thread
+    (``cv2.ipp.setUseIPP``) and is restored; it costs under 0.3 ms per call."""
+    import cv2
+
+    before = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)
+    try:
+        return cv2.cornerSubPix(gray, pts, (win, win), (-1, -1),
+                                (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+                                 int(iterations), float(epsilon)))
+    finally:
+        cv2.ipp.setUseIPP(before)
 
 
 def empty_observations() -> Observations:

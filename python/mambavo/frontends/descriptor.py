@@ -16,7 +16,7 @@ from typing import Optional
 import numpy as np
 
 from ..config import FrontendConfig
-from .base import MotionHint, Observations, in_bounds
+from .base import MotionHint, Observations, corner_subpixel, in_bounds
 
 __all__ = ["DescriptorMatcher", "ORBMatcher", "SIFTMatcher"]
 
@@ -106,11 +106,7 @@ class DescriptorMatcher:
         if cfg.subpixel and self._refine_corners:
             # Keypoints detected on pyramid levels sit on that level's pixel grid: refine
             # them to the corner on the full-resolution image.
-            import cv2
-
-            ref = cv2.cornerSubPix(gray, uv.astype(np.float32).reshape(-1, 1, 2), (3, 3),
-                                   (-1, -1),
-                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+            ref = corner_subpixel(gray, uv.astype(np.float32).reshape(-1, 1, 2))
             ref = ref.reshape(-1, 2).astype(np.float64)
             close = np.linalg.norm(ref - uv, axis=1) < 2.0
             uv[close] = ref[close]

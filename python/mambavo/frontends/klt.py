@@ -21,8 +21,8 @@ from typing import Dict, Optional
 import numpy as np
 
 from ..config import FrontendConfig
-from .base import (MotionHint, Observations, empty_observations, in_bounds, spread_mask,
-                   structure_information, structure_tensor)
+from .base import (MotionHint, Observations, corner_subpixel, empty_observations,
+                   in_bounds, spread_mask, structure_information, structure_tensor)
 
 __all__ = ["KLTMatcher"]
 
@@ -129,8 +129,7 @@ class KLTMatcher:
         if pts is None or len(pts) == 0:
             return empty_observations()
         if self.cfg.subpixel:
-            pts = cv2.cornerSubPix(self._gray, pts.astype(np.float32), (3, 3), (-1, -1),
-                                   (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03))
+            pts = corner_subpixel(self._gray, pts.astype(np.float32))
         uv = pts.reshape(-1, 2).astype(np.float32)
         uv = uv[in_bounds(uv, self._gray.shape, self.cfg.border)]
         ids = np.arange(self._next_id, self._next_id + len(uv), dtype=np.int64)
