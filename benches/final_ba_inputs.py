@@ -7,8 +7,9 @@ solves it again under other settings, offline.
 
 ``capture`` runs the ``anchored_ba`` preset on a synthetic sequence of the generator
 (default: the 2.2 rad/s rotation preset, 90 frames at 640x480, the test suite's
-settings) and writes the tracker's history (:meth:`TrackHistory.to_arrays`), its poses
-``T_cw``, the intrinsics and the ground truth to one ``.npz`` (no pickles). ``solve``
+settings) and writes the final BA's inputs (:func:`mambavo.final_ba.inputs_to_arrays`:
+the tracker's history, its poses ``T_cw``, the intrinsics) and the ground truth to one
+``.npz`` (no pickles). ``solve``
 reads such a file and prints the final BA's status and ATE (Sim(3), % of the path) for
 each ``--set`` of ``final_ba`` options, next to the preset's.
 
@@ -22,7 +23,7 @@ numpy's linear algebra around it) and repeatable, so its tests read captured inp
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
+import json
 from typing import Dict, List
 
 import numpy as np
@@ -32,19 +33,18 @@ from mambavo import Odometry
 from mambavo.config import Config
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import Trajectory, ate
-from mambavo.final_ba import TrackHistory, refine_poses
+from mambavo.final_ba import inputs_from_arrays, inputs_to_arrays, refine_poses
 
 
 def capture(seed: int, width: int, height: int, motion: str, frames: int) -> Dict[str, np.ndarray]:
     """The final BA's inputs of one ``anchored_ba`` run, as arrays."""
     seq = make_sequence(seed, frames, width=width, height=height, motion=motion,
                         scene="boxes", noise=1.0)
-    seen: List[tuple] = []
+    seen: List[Dict[str, np.ndarray]] = []
     real = odometry_module.refine_poses
 
     def spy(history, T_cw, K, cfg):
-        seen.append((history.to_arrays(), {k: v.copy() for k, v in T_cw.items()},
-                     np.asarray(K, np.float64)))
+        seen.append(inputs_to_arrays(history, T_cw, K))     # copies: finish() writes T_cw
         return real(history, T_cw, K, cfg)
 
     odometry_module.refine_poses = spy
@@ -57,22 +57,16 @@ def capture(seed: int, width: int, height: int, motion: str, frames: int) -> Dic
         odometry_module.refine_poses = real
     if not seen:
         raise RuntimeError("the run did not reach the final BA")
-    arrays, T_cw, K = seen[-1]
     gt = seq.ground_truth
-    keys = np.array(sorted(T_cw), np.int64)
-    arrays.update(T_keys=keys, T_cw=np.array([T_cw[k] for k in keys]), K=K,
-                  gt_T_wc=gt.matrices, gt_timestamps=gt.timestamps,
-                  run_ate=np.array(ate(gt, res.trajectory).rmse / gt.path_length))
-    return arrays
+    return dict(seen[-1], gt_T_wc=gt.matrices, gt_timestamps=gt.timestamps,
+                run_ate=np.array(ate(gt, res.trajectory).rmse / gt.path_length))
 
 
 def load(path: str):
     """``(history, T_cw, K, ground truth)`` of a file :func:`capture` wrote."""
     with np.load(path, allow_pickle=False) as f:
         a = {k: f[k] for k in f.files}
-    T_cw = {int(k): T for k, T in zip(a["T_keys"], a["T_cw"])}
-    return (TrackHistory.from_arrays(a), T_cw, a["K"],
-            Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
+    return (*inputs_from_arrays(a), Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
 
 
 def ate_of(result, gt: Trajectory) -> float:
@@ -84,14 +78,14 @@ def ate_of(result, gt: Trajectory) -> float:
     return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
 
 
-def _parse_set(items: List[str]) -> Dict[str, object]:
-    out: Dict[str, object] = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        low = value.lower()
-        out[name] = (low == "true") if low in ("true", "false") else float(value) \
-            if any(c in value for c in ".e") else int(value)
-    return out
+def _final_ba_config(item: str):
+    """``anchored_ba``'s final_ba with one ``NAME=JSON`` option changed, through the
+    configuration's own overrides (an unknown name or a bad value raises)."""
+    if "=" not in item:
+        raise ValueError(f"--set expects NAME=VALUE, got {item!r}")
+    name, value = item.split("=", 1)
+    return Config.from_preset("anchored_ba", **{f"final_ba__{name.strip()}":
+                                               json.loads(value)}).final_ba
 
 
 def main() -> None:
@@ -116,9 +110,10 @@ def main() -> None:
               f"observations; the run's ATE {100 * float(arrays['run_ate']):.2f} % of the path")
         return
     history, T_cw, K, gt = load(args.path)
-    cfg = Config.from_preset("anchored_ba").final_ba
-    for label, over in [("anchored_ba", {})] + [(item, _parse_set([item])) for item in args.set]:
-        r = refine_poses(history, T_cw, K, replace(cfg, **over))
+    configs = [("anchored_ba", Config.from_preset("anchored_ba").final_ba)]
+    configs += [(item, _final_ba_config(item)) for item in args.set]
+    for label, cfg in configs:
+        r = refine_poses(history, T_cw, K, cfg)
         print(f"{label:40s} {r.status:28s} ATE {100 * ate_of(r, gt):.2f} % of the path")
 
 

@@ -631,12 +631,12 @@ def _captured_turns():
 
     from mambavo.eval import Trajectory
 
+    from mambavo.final_ba import inputs_from_arrays
+
     with np.load(Path(__file__).parent / "data" / "final_ba_turns_seed6.npz",
                  allow_pickle=False) as f:
         a = {k: f[k] for k in f.files}
-    T_cw = {int(k): T for k, T in zip(a["T_keys"], a["T_cw"])}
-    return (TrackHistory.from_arrays(a), T_cw, a["K"],
-            Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
+    return (*inputs_from_arrays(a), Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
 
 
 def test_track_history_round_trips_through_arrays():

@@ -58,7 +58,8 @@ from .global_start import average_rotations, essential_rotations, known_rotation
 from .vo_geometry import (bearings, dlt_points, from_pose7, robust_rotation_only_fit,
                           rotation_angle_deg, to_pose7)
 
-__all__ = ["TrackHistory", "FinalBAResult", "refine_poses"]
+__all__ = ["TrackHistory", "FinalBAResult", "refine_poses", "inputs_to_arrays",
+           "inputs_from_arrays"]
 
 #: A refined frame may not turn by more than this against the tracker's estimate: the
 #: tracker's rotations are good to a fraction of a degree, so a larger change means the
@@ -173,6 +174,24 @@ class TrackHistory:
                 appearance=np.asarray(arrays["appearance"][a:b], np.float64),
                 structure=None if np.all(np.isnan(st)) else st))
         return history
+
+
+def inputs_to_arrays(history: TrackHistory, T_cw: Dict[int, np.ndarray],
+                     K) -> Dict[str, np.ndarray]:
+    """:func:`refine_poses`'s inputs as plain arrays (for ``np.savez``; a solve can then be
+    repeated offline, on another machine or under other settings):
+    :meth:`TrackHistory.to_arrays` plus the poses by frame index and the intrinsics."""
+    keys = np.array(sorted(T_cw), np.int64)
+    return dict(history.to_arrays(), T_keys=keys,
+                T_cw=np.array([T_cw[k] for k in keys]).reshape(len(keys), 4, 4),
+                K=np.asarray(K, np.float64))
+
+
+def inputs_from_arrays(arrays):
+    """``(history, T_cw, K)`` from the arrays :func:`inputs_to_arrays` wrote (any mapping
+    of them, e.g. an ``np.load`` of the file)."""
+    T_cw = {int(k): np.asarray(T) for k, T in zip(arrays["T_keys"], arrays["T_cw"])}
+    return TrackHistory.from_arrays(arrays), T_cw, np.asarray(arrays["K"], np.float64)
 
 
 @dataclass
