@@ -298,7 +298,10 @@ def test_track_history_is_bounded_and_merges_a_frame_added_twice():
                                  dict(global_start=1), dict(final_huber_px=-0.3),
                                  dict(final_huber_px=float("nan")),
                                  dict(track_cauchy_px=-0.1), dict(reweigh_left_out=1),
-                                 dict(track_cauchy_px=float("nan"))])
+                                 dict(track_cauchy_px=float("nan")),
+                                 dict(global_drift_deg=(float("nan"),)),
+                                 dict(global_drift_deg=(45.0,)), dict(global_drift_deg="2"),
+                                 dict(global_drift_deg=(True,))])
 def test_bad_final_ba_config_is_rejected(bad):
     with pytest.raises(ValueError, match="final_ba|FinalBAConfig"):
         Config(final_ba=FinalBAConfig(**bad))
@@ -620,21 +623,21 @@ def test_the_left_out_tracks_back_in_the_reweighting_bring_seed_9_within_1_perce
     assert _ate_of(without, gt) > 0.0095
 
 
-def _captured_turns():
+def _captured_turns(name: str = "final_ba_turns_seed6.npz"):
     """``(history, T_cw, K, ground truth)``: the final BA's inputs of an ``anchored_ba``
-    run on the 2.2 rad/s preset's seed 6 at 640x480 (``python benches/final_ba_inputs.py
-    capture --seed 6``, session 19), captured while the front end still ran
-    cv2.cornerSubPix through IPP, whose code differs by CPU: fixed tracks keep this test
-    independent of the front end (session 18's box and session 19's gave 0.30 and 0.88 %
-    on seed 9 from the same frames); the final BA on fixed tracks is repeatable."""
+    run on the 2.2 rad/s preset at 640x480 (``python benches/final_ba_inputs.py capture
+    --seed N``). Seed 6's (the default) was captured in session 19 while the front end
+    still ran cv2.cornerSubPix through IPP, whose code differs by CPU; seed 5's in
+    session 20, after that change. Fixed tracks keep these tests independent of the front
+    end (session 18's box and session 19's gave 0.30 and 0.88 % on seed 9 from the same
+    frames); the final BA on fixed tracks is repeatable."""
     from pathlib import Path
 
     from mambavo.eval import Trajectory
 
     from mambavo.final_ba import inputs_from_arrays
 
-    with np.load(Path(__file__).parent / "data" / "final_ba_turns_seed6.npz",
-                 allow_pickle=False) as f:
+    with np.load(Path(__file__).parent / "data" / name, allow_pickle=False) as f:
         a = {k: f[k] for k in f.files}
     return (*inputs_from_arrays(a), Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
 
@@ -690,3 +693,24 @@ def test_captured_turns_a_solve_s_masked_share_counts_only_edges_that_can_be_act
                    gt) > 0.02
     assert _ate_of(refine_poses(history, T_cw, K, replace(cfg, track_cauchy_px=0.0)),
                    gt) > 0.02
+
+
+def test_drifted_global_starts_bring_a_run_the_tracker_never_initialised_within_1_percent():
+    """Seed 5 of the 2.2 rad/s preset at 640x480 (captured tracks): the tracker never
+    initialises (every pair reports the planar ambiguity), and the global start places
+    all 90 frames. Its averaged rotations drift off the truth (median 1.1 deg, 3.2 at
+    the end) and the solve from them ends at 4.49 % of the path. The start turned by a
+    drift of +2 deg (``global_drift_deg``) ends at 0.42 %, with the lowest final cost of
+    the three (165 against 268-269; -2 deg: 4.61 %), and wins (session 20)."""
+    from dataclasses import replace
+
+    history, T_cw, K, gt = _captured_turns("final_ba_turns_seed5.npz")
+    assert not T_cw                                   # the tracker placed no frame
+    cfg = Config.from_preset("anchored_ba").final_ba
+    assert tuple(cfg.global_drift_deg) == (-2.0, 2.0)
+    r = refine_poses(history, T_cw, K, cfg)
+    assert r.hypotheses == 3 and r.status.endswith("(global start)"), r.summary()
+    assert len(r.T_cw) == 90 and _ate_of(r, gt) < 0.006
+    single = refine_poses(history, T_cw, K, replace(cfg, global_drift_deg=()))
+    assert single.hypotheses == 1 and _ate_of(single, gt) > 0.03
+    assert r.final_cost < 0.8 * single.final_cost

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from mambavo.global_start import (_so3_exp, _so3_log, average_rotations,
-                                  essential_rotations, known_rotation_centres)
+                                  essential_rotations, known_rotation_centres,
+                                  turned_by_drift)
 
 K = np.array([400.0, 400.0, 320.0, 240.0])
 
@@ -85,6 +86,28 @@ def test_averaging_removes_a_chain_drift_and_rejects_a_flipped_pair():
     err = max(_angle_deg(R[k], R_true[k]) for k in range(F))
     assert err < 0.15, err
     np.testing.assert_allclose(R[0], R_chain[0], atol=1e-12)   # the gauge stays
+
+
+def test_turned_by_drift_undoes_a_linear_drift_about_the_turning_axis():
+    R_true, _ = _walk()
+    F = len(R_true)
+    # The walk turns 3 deg a frame about y: R_cw,k+1 R_cw,k^T turns about -y in camera
+    # coordinates. A drift of 2 deg over the walk about that axis (with the turn) is what
+    # turned_by_drift(-2) takes away again.
+    drift = _so3_exp(np.radians(2.0) * (np.arange(F) / (F - 1))[:, None] * np.array([0, -1.0, 0]))
+    R_drifted = np.einsum("nij,njk->nik", drift, R_true)
+    assert _angle_deg(R_drifted[-1], R_true[-1]) == pytest.approx(2.0, abs=1e-9)
+    R = turned_by_drift(R_drifted, -2.0)
+    # The mean turning axis is -y up to the walk's small nod about x (0.03 deg left of
+    # the 2 deg).
+    err = [_angle_deg(R[k], R_true[k]) for k in range(F)]
+    assert max(err) < 0.05, err
+    np.testing.assert_allclose(R[0], R_drifted[0], atol=1e-12)   # the first frame stays
+    steps = [_angle_deg(turned_by_drift(R_true, 3.0)[k], R_true[k]) for k in (0, F // 2, F - 1)]
+    np.testing.assert_allclose(steps, [0.0, 3.0 * (F // 2) / (F - 1), 3.0], atol=1e-9)
+    np.testing.assert_array_equal(turned_by_drift(R_true, 0.0), R_true)
+    still = np.tile(np.eye(3), (5, 1, 1))                       # no turn: no axis
+    np.testing.assert_array_equal(turned_by_drift(still, 2.0), still)
 
 
 def test_essential_rotations_of_exact_tracks_are_the_true_relative_rotations():

@@ -552,10 +552,11 @@ def test_multi_view_bootstrap_initialises_where_every_pair_stays_ambiguous():
                           "even batch BA on ideal tracks at KLT's noise ends at 1.1-2.9 % "
                           "(benches/monocular_floor.py; docs/odometry.md, known "
                           "limitations); not <= 1 % (at 640x480 that floor is 0.27-0.80 %; "
-                          "there anchored_ba is within it on 8 of 10 seeds, session 19, "
-                          "with tracks that no longer depend on the CPU's IPP kernels; "
-                          "seeds 0, 3, 8 and 9 and the captured tracks of seed 6 are "
-                          "pinned in tests/test_final_ba.py)",
+                          "there anchored_ba is within it on 9 of 10 seeds, session 20, "
+                          "with tracks that no longer depend on the CPU's IPP kernels and "
+                          "drift hypotheses for the final BA's global start; seeds 0, 3, 8 "
+                          "and 9 and the captured tracks of seeds 5 and 6 are pinned in "
+                          "tests/test_final_ba.py)",
                    strict=False)
 def test_rotation_heavy_ate_within_1_percent(rotation_seq):
     res, rel = _accuracy(*rotation_seq)

@@ -416,6 +416,15 @@ class FinalBAConfig:
     #: (triangulated at the solution first): the filter keeps the choice between the
     #: starts steady, the weights then keep a bad track from pulling.
     reweigh_left_out: bool = False
+    #: With ``global_start``, more global starts: the averaged rotations turned about
+    #: their mean turning axis by a drift growing linearly to each of these angles
+    #: (degrees) over the history (``mambavo.global_start.turned_by_drift``). On fast
+    #: turns their error is mostly such a drift (the chain's bias), and a start whose slow
+    #: rotation error is 1 deg too large ends in another minimum (synthetic 2.2 rad/s
+    #: seed 5: the averaged rotations 1.1 deg off, 4.49 % of the path; with the true
+    #: rotations' slow part 0.48 %). Each start is refined through every stage and the
+    #: lowest final cost wins: each costs a solve, up to three times ``finish``'s time.
+    global_drift_deg: Tuple[float, ...] = ()
 
     def validate(self) -> None:
         _integers(self, "frames", "iterations", "min_views", "final_iterations")
@@ -424,6 +433,11 @@ class FinalBAConfig:
             _check(isinstance(getattr(self, name), bool), f"final_ba.{name}", "a bool",
                    getattr(self, name))
         _non_negative(self, "frames", "appearance_ratio", "final_huber_px", "track_cauchy_px")
+        d = self.global_drift_deg
+        _check(isinstance(d, (tuple, list)) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            and abs(v) <= 30 for v in d), "final_ba.global_drift_deg",
+            "a tuple of finite numbers within +-30 (degrees)", d)
         _positive(self, "iterations", "huber_px")
         _check(self.frames == 0 or self.frames >= 3, "final_ba.frames", "0 (off) or >= 3",
                self.frames)
@@ -606,14 +620,18 @@ def _anchored_ba() -> Config:
     1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
     with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 56 of the
     62 synthetic runs; with the left-out tracks back in it (``reweigh_left_out``) 8 of 10,
-    and 9 of 10 at fr1/360's rates at 320x240."""
+    and 9 of 10 at fr1/360's rates at 320x240. Session 20, with starts whose rotations
+    carry a drift of -2 / +2 deg (``global_drift_deg``): 9 of 10 at 640x480 (seed 5
+    4.49 -> 0.42 %), the other synthetic and the real rows unchanged, ``finish`` up to
+    5.6x slower on those runs."""
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
-    # The track reweighting adds 20 iterations there (34 -> 54; session 18).
+    # The track reweighting adds 20 iterations there (34 -> 54; session 18). The drift
+    # hypotheses 20.6 -> 36.2 s on a 300-frame slow run (session 20).
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
                                  final_huber_px=0.3, track_cauchy_px=0.1,
-                                 reweigh_left_out=True)
+                                 reweigh_left_out=True, global_drift_deg=(-2.0, 2.0))
     # Fast turns while initialising: keep consecutive frames linked for the final BA.
     cfg.init.top_up_tracks = 600
     # The final BA weighs each observation by its window's structure tensor.

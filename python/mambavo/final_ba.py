@@ -26,6 +26,11 @@ problem, and it is solved a second time from a start that needs no tracker
 on fast turns the tracker's bootstrap can be wrong and its start then ends in a minimum
 twice the true one's cost. The better fit on the edges both solves keep wins.
 
+With ``global_drift_deg`` there are more global starts, the averaged rotations turned by
+a slow drift about their turning axis (their error on fast turns is mostly such a drift,
+and 1 deg of it decides the minimum): each start against the tracker's is refined through
+every stage below, and the lowest final cost wins (the first solves do not rank them).
+
 With ``final_huber_px`` the winner is then refined under a tighter Huber kernel (0.3 px in
 ``anchored_ba``, near KLT's sub-pixel noise): graduated, since the wide kernel finds the
 basin that the tight one, from the start, often misses.
@@ -47,14 +52,15 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Deque, Dict, NamedTuple, Optional
+from typing import Deque, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .config import FinalBAConfig
 from .frontends.base import Observations
 from .solvers import bundle_adjust
-from .global_start import average_rotations, essential_rotations, known_rotation_centres
+from .global_start import (average_rotations, essential_rotations, known_rotation_centres,
+                           turned_by_drift)
 from .vo_geometry import (bearings, dlt_points, from_pose7, robust_rotation_only_fit,
                           rotation_angle_deg, to_pose7)
 
@@ -210,12 +216,13 @@ class FinalBAResult:
                                         # last stage's)
     iterations: int = 0                 # the winner's, its further iterations included
     reweighted: int = 0                 # rounds of track reweighting accepted
+    hypotheses: int = 0                 # starts refined to the end (the lowest cost won)
 
     def summary(self) -> Dict[str, object]:
         return dict(status=self.status, frames=self.frames, points=self.points,
                     edges=self.edges, left_out=self.left_out, iterations=self.iterations,
                     initial_cost=self.initial_cost, final_cost=self.final_cost,
-                    reweighted=self.reweighted)
+                    reweighted=self.reweighted, hypotheses=self.hypotheses)
 
 
 def _host_depth(b_host: np.ndarray, b_other: np.ndarray, T_host: np.ndarray,
@@ -357,6 +364,21 @@ def _track_weights(r, info: Optional[np.ndarray], point: np.ndarray, n_points: i
     return w if np.all(np.isfinite(w)) else None
 
 
+class _Refined(NamedTuple):
+    """A solve after every stage: its result, which start it came from, and the first
+    solve's initial cost, the iterations in all and the reweighting rounds accepted."""
+    res: object
+    start: str
+    initial_cost: float
+    iterations: int
+    reweighted: int
+
+
+def _cost_or_inf(r: _Refined) -> float:
+    cost = float(r.res.final_cost)
+    return cost if np.isfinite(cost) else float("inf")
+
+
 class _Edges(NamedTuple):
     """One solve's problem: per edge its row, point, pixel and information (``info``
     None: identity); per point its host row and host pixel."""
@@ -489,26 +511,30 @@ def _gauge_to_tracker(T1: np.ndarray, rows, T_cw: Dict[int, np.ndarray],
     return _with_centres(np.einsum("nij,kj->nik", T1[:, :3, :3], Rs), c)
 
 
-def _linear_start(rows, frame: np.ndarray, point: np.ndarray, pix: np.ndarray, K,
-                  R_chain: np.ndarray, base: np.ndarray, host: np.ndarray):
-    """``(T_cw, inverse depths)`` from averaged rotations (the chain and the essential
-    matrices of frames 5-15 apart) and the centres and points they make linear
-    (:mod:`mambavo.global_start`), in the gauge of ``base`` (the first frame's start);
-    ``None`` where that fails."""
+def _linear_starts(rows, frame: np.ndarray, point: np.ndarray, pix: np.ndarray, K,
+                   R_chain: np.ndarray, base: np.ndarray, host: np.ndarray,
+                   drifts_deg: Sequence[float]) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """``(T_cw, inverse depths)`` for each drift of ``drifts_deg``: the averaged rotations
+    (the chain and the essential matrices of frames 5-15 apart) turned by that drift
+    (:func:`mambavo.global_start.turned_by_drift`; 0: as averaged), and the centres and
+    points they make linear (:mod:`mambavo.global_start`), in the gauge of ``base`` (the
+    first frame's start). A drift whose problem is degenerate is left out."""
     pairs = essential_rotations([r[1] for r in rows], [r[2] for r in rows], K)
-    R = np.einsum("nij,jk->nik", average_rotations(R_chain, pairs), base[:3, :3])
+    averaged = average_rotations(R_chain, pairs)
     b = bearings(pix, K)
     b /= np.linalg.norm(b, axis=1, keepdims=True)
-    cx = known_rotation_centres(R, frame, point, b)
-    if cx is None:
-        return None
-    c, X = cx
-    c = c + _centres(base[None])[0]
-    X = X + _centres(base[None])[0]
-    z = np.einsum("pj,pj->p", R[host, 2], X - c[host])
-    if np.sum(np.isfinite(z) & (z > 0)) < 10:
-        return None
-    return _with_centres(R, c), _start_inverse_depths(z)
+    c_base = _centres(base[None])[0]
+    starts = []
+    for drift in drifts_deg:
+        R = np.einsum("nij,jk->nik", turned_by_drift(averaged, drift), base[:3, :3])
+        cx = known_rotation_centres(R, frame, point, b)
+        if cx is None:
+            continue
+        c, X = cx[0] + c_base, cx[1] + c_base
+        z = np.einsum("pj,pj->p", R[host, 2], X - c[host])
+        if np.sum(np.isfinite(z) & (z > 0)) >= 10:
+            starts.append((_with_centres(R, c), _start_inverse_depths(z)))
+    return starts
 
 
 def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
@@ -525,15 +551,16 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     With ``cfg.global_start`` the frames of the history that the tracker did not place
     join the problem (turned from the nearest placed frame by the chained rotation-only
     fits), and the same problem is also solved from a global start: averaged rotations
-    and the centres and points they make linear (:mod:`mambavo.global_start`). The one
-    with the lower cost on the edges both keep (the solver masks those of points behind a
-    camera) wins, and goes on for ``cfg.final_iterations``: under ``cfg.final_huber_px``
-    when that is set, otherwise only when it stopped at ``cfg.iterations``; then, with
-    ``cfg.track_cauchy_px``, for a few rounds with each track reweighed by its residual
-    (a round whose solve would be refused ends them). The global
-    solve's gauge is set to the tracker's: the first frame held at its pose and the scale
-    set back, or (the first frame not placed by the tracker) a similarity onto the placed
-    frames.
+    and the centres and points they make linear (:mod:`mambavo.global_start`), and from
+    each drift of ``cfg.global_drift_deg`` added to those rotations. Each global start
+    meets the tracker's: the one with the lower cost on the edges both keep (the solver
+    masks those of points behind a camera) goes on for ``cfg.final_iterations``, under
+    ``cfg.final_huber_px`` when that is set, otherwise only when it stopped at
+    ``cfg.iterations``; then, with ``cfg.track_cauchy_px``, for a few rounds with each
+    track reweighed by its residual (a round whose solve would be refused ends them).
+    Of those refined solves the lowest final cost wins. The global solve's gauge is set
+    to the tracker's: the first frame held at its pose and the scale set back, or (the
+    first frame not placed by the tracker) a similarity onto the placed frames.
 
     Returns an empty result (the tracker's poses stand) when the problem is too small,
     the solve fails, or (from the tracker's start) a frame would turn by more than 5
@@ -587,8 +614,8 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     if R_chain is not None:
         first = rows[0][0]
         base = placed_ok[first] if first in placed_ok else np.eye(4)
-        lin = _linear_start(rows, frame, point, pix, K, R_chain, base, host)
-        if lin is not None:
+        drifts = (0.0,) + tuple(float(d) for d in cfg.global_drift_deg)
+        for lin in _linear_starts(rows, frame, point, pix, K, R_chain, base, host, drifts):
             solves.append((solve(*lin), lin[0], "global"))
     k2 = float(cfg.huber_px) ** 2
 
@@ -631,54 +658,79 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         return None
 
     reasons = [why_not(*s) for s in solves]
-    candidates = [s for s, why in zip(solves, reasons) if why is None]
-    if not candidates:
+    ok = [s for s, why in zip(solves, reasons) if why is None]
+    if not ok:
         out.status = f"refused ({', '.join(sorted(set(reasons)))})"
         return out
-    res, T_start, start = candidates[0]
-    for cand in candidates[1:]:
-        if better(cand[0], res):
-            res, T_start, start = cand
-    res_initial, iterations = float(res.initial_cost), int(res.iterations)
     final_huber = float(cfg.final_huber_px or cfg.huber_px)
     retuned = final_huber != cfg.huber_px
-    if cfg.final_iterations > 0 and (retuned or str(res.status) == "max_iterations"):
-        # The winner goes on from where it stopped (its poses and inverse depths), under
-        # the tighter kernel when one is set; costs under another kernel do not compare,
-        # so then only the solve's own checks decide.
-        more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
-                     cfg.final_iterations, huber=final_huber)
-        if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
-            res, iterations = more, iterations + int(more.iterations)
-    if cfg.track_cauchy_px > 0:
-        p = solved
-        if cfg.reweigh_left_out and out.left_out:
-            # The tracks the appearance filter left out come back, triangulated with the
-            # poses held: the filter keeps the starts' choice steady, the weights then
-            # keep a bad track from pulling.
-            grown = _with_left_out(rows, cfg, from_pose7(np.asarray(res.poses_cw)), solved,
-                                   track[first_edge], np.asarray(res.inverse_depth), K)
-            if grown is not None:
-                tri = solve(from_pose7(np.asarray(res.poses_cw)), grown[1], cfg.iterations,
-                            huber=final_huber, p=grown[0], n_fixed=len(rows))
-                if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
-                    p, res = grown[0], tri
-                    iterations += int(tri.iterations)
-        for _ in range(_REWEIGHT_ROUNDS):
-            # Each round from the unweighted information and the latest residuals (IRLS);
-            # costs under other weights do not compare, so the solve's own checks decide.
-            w = _track_weights(res, p.info, p.point, p.n_points, float(cfg.track_cauchy_px))
-            if w is None:
-                break
+
+    def refined(res, T_start: np.ndarray, start: str) -> "_Refined":
+        """The stages after the first solve, from ``res``."""
+        res_initial, iterations, reweighted = float(res.initial_cost), int(res.iterations), 0
+        if cfg.final_iterations > 0 and (retuned or str(res.status) == "max_iterations"):
+            # On from where it stopped (its poses and inverse depths), under the tighter
+            # kernel when one is set; costs under another kernel do not compare, so then
+            # only the solve's own checks decide.
             more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
-                         cfg.final_iterations or cfg.iterations, huber=final_huber,
-                         track_weights=w, p=p)
-            if why_not(more, T_start, start, p) is not None:
-                break
-            res, iterations = more, iterations + int(more.iterations)
-            out.reweighted += 1
-    out.initial_cost, out.final_cost = float(res_initial), float(res.final_cost)
-    out.iterations = iterations
+                         cfg.final_iterations, huber=final_huber)
+            if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
+                res, iterations = more, iterations + int(more.iterations)
+        if cfg.track_cauchy_px > 0:
+            p = solved
+            if cfg.reweigh_left_out and out.left_out:
+                # The tracks the appearance filter left out come back, triangulated with
+                # the poses held: the filter keeps the starts' choice steady, the weights
+                # then keep a bad track from pulling.
+                grown = _with_left_out(rows, cfg, from_pose7(np.asarray(res.poses_cw)),
+                                       solved, track[first_edge],
+                                       np.asarray(res.inverse_depth), K)
+                if grown is not None:
+                    tri = solve(from_pose7(np.asarray(res.poses_cw)), grown[1],
+                                cfg.iterations, huber=final_huber, p=grown[0],
+                                n_fixed=len(rows))
+                    if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
+                        p, res = grown[0], tri
+                        iterations += int(tri.iterations)
+            for _ in range(_REWEIGHT_ROUNDS):
+                # Each round from the unweighted information and the latest residuals
+                # (IRLS); costs under other weights do not compare, so the solve's own
+                # checks decide.
+                w = _track_weights(res, p.info, p.point, p.n_points, float(cfg.track_cauchy_px))
+                if w is None:
+                    break
+                more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
+                             cfg.final_iterations or cfg.iterations, huber=final_huber,
+                             track_weights=w, p=p)
+                if why_not(more, T_start, start, p) is not None:
+                    break
+                res, iterations = more, iterations + int(more.iterations)
+                reweighted += 1
+        return _Refined(res, start, res_initial, iterations, reweighted)
+
+    # Each global start is one hypothesis against the tracker's start: the better first
+    # solve of the two (on the edges both keep) is refined. Those refinements then
+    # compare by their final cost: the same problem under weights normalised to the
+    # median edge, though each hypothesis's own (the first solves do not rank the
+    # hypotheses: one that the later stages take to the right minimum can mask many more
+    # edges at first; synthetic 2.2 rad/s seed 5: 17 % at the first solve, 0.42 % of the
+    # path in the end against 4.49 %).
+    tracker = [s for s in ok if s[2] == "tracker"]
+    contests = [tracker + [s] for s in ok if s[2] != "tracker"] or [tracker]
+    winners = []
+    for contest in contests:
+        winner = contest[0]
+        for cand in contest[1:]:
+            if better(cand[0], winner[0]):
+                winner = cand
+        if not any(winner is w for w in winners):      # the tracker's is refined once
+            winners.append(winner)
+    best = min((refined(*w) for w in winners), key=_cost_or_inf)   # ties: the first
+    res, start = best.res, best.start
+    out.reweighted = best.reweighted
+    out.initial_cost, out.final_cost = best.initial_cost, float(res.final_cost)
+    out.iterations = best.iterations
+    out.hypotheses = len(winners)
     out.status = str(res.status) if start == "tracker" else f"{res.status} ({start} start)"
     T1 = from_pose7(np.asarray(res.poses_cw))
     T1 = _gauge_to_tracker(T1, rows, placed_ok, first_fixed=rows[0][0] in placed_ok)

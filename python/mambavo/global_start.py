@@ -24,7 +24,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["essential_rotations", "average_rotations", "known_rotation_centres"]
+__all__ = ["essential_rotations", "average_rotations", "turned_by_drift",
+           "known_rotation_centres"]
 
 #: Relative rotations from essential matrices this many frames apart.
 DEFAULT_GAPS = (5, 10, 15)
@@ -127,6 +128,24 @@ def average_rotations(R_chain: np.ndarray,
         omega = np.vstack([np.zeros(3), omega.reshape(F - 1, 3)])
         R = np.einsum("nij,njk->nik", _so3_exp(omega), R)
     return R
+
+
+def turned_by_drift(R_cw: np.ndarray, drift_deg: float) -> np.ndarray:
+    """The rotations ``R_cw`` (F, 3, 3) turned, in camera coordinates, about their mean
+    turning axis (that of the consecutive relative rotations) by an angle growing linearly
+    from 0 at the first frame to ``drift_deg`` at the last: another hypothesis for
+    averaged rotations whose error is mostly such a slow drift (the chain's bias, about
+    t / z per frame, is about the turning axis). Unchanged when they do not turn."""
+    R_cw = np.asarray(R_cw, np.float64)
+    F = len(R_cw)
+    if F < 2 or drift_deg == 0:
+        return R_cw.copy()
+    axis = _so3_log(np.einsum("nij,nkj->nik", R_cw[1:], R_cw[:-1])).mean(axis=0)
+    norm = float(np.linalg.norm(axis))
+    if not norm > 1e-12:
+        return R_cw.copy()
+    angle = np.radians(float(drift_deg)) * np.arange(F) / (F - 1)
+    return np.einsum("nij,njk->nik", _so3_exp(angle[:, None] * (axis / norm)[None]), R_cw)
 
 
 def known_rotation_centres(R_cw: np.ndarray, frame: np.ndarray, point: np.ndarray,
