@@ -3,7 +3,7 @@ solves it again under other settings, offline.
 
     python benches/final_ba_inputs.py capture --seed 9 --out tests/data/final_ba_turns_seed9.npz
     python benches/final_ba_inputs.py solve tests/data/final_ba_turns_seed9.npz \\
-        --set track_cauchy_px=0 --set reweigh_left_out=false
+        --set track_cauchy_px=0 --set reweigh_left_out=false --set 'global_drift_deg=[]'
 
 ``capture`` runs the ``anchored_ba`` preset on a synthetic sequence of the generator
 (default: the 2.2 rad/s rotation preset, 90 frames at 640x480, the test suite's
