@@ -628,7 +628,7 @@ def _anchored_ba() -> Config:
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.
     # The track reweighting adds 20 iterations there (34 -> 54; session 18). The drift
-    # hypotheses 20.6 -> 36.2 s on a 300-frame slow run (session 20).
+    # hypotheses 16.5 -> 25.2 s on a 300-frame slow run (session 20).
     cfg.final_ba = FinalBAConfig(frames=300, global_start=True, final_iterations=250,
                                  final_huber_px=0.3, track_cauchy_px=0.1,
                                  reweigh_left_out=True, global_drift_deg=(-2.0, 2.0))
