@@ -33,7 +33,7 @@ from mambavo import Odometry
 from mambavo.config import Config
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import Trajectory, ate
-from mambavo.final_ba import inputs_from_arrays, inputs_to_arrays, refine_poses
+from mambavo.final_ba import inputs_to_arrays, read_inputs, refine_poses, refined_trajectory
 
 
 def capture(seed: int, width: int, height: int, motion: str, frames: int) -> Dict[str, np.ndarray]:
@@ -62,20 +62,13 @@ def capture(seed: int, width: int, height: int, motion: str, frames: int) -> Dic
                 run_ate=np.array(ate(gt, res.trajectory).rmse / gt.path_length))
 
 
-def load(path: str):
-    """``(history, T_cw, K, ground truth)`` of a file :func:`capture` wrote."""
-    with np.load(path, allow_pickle=False) as f:
-        a = {k: f[k] for k in f.files}
-    return (*inputs_from_arrays(a), Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
-
-
 def ate_of(result, gt: Trajectory) -> float:
     """ATE (Sim(3)) of a refine_poses result over every frame, relative to the path;
     NaN when it did not refine them all."""
-    if len(result.T_cw) != len(gt):
+    trajectory = refined_trajectory(result, gt.timestamps)
+    if trajectory is None:
         return float("nan")
-    T_wc = np.linalg.inv(np.array([result.T_cw[i] for i in range(len(gt))]))
-    return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
+    return ate(gt, trajectory).rmse / gt.path_length
 
 
 def _final_ba_config(item: str):
@@ -109,7 +102,7 @@ def main() -> None:
         print(f"{args.out}: {len(arrays['frame_index'])} frames, {len(arrays['ids'])} "
               f"observations; the run's ATE {100 * float(arrays['run_ate']):.2f} % of the path")
         return
-    history, T_cw, K, gt = load(args.path)
+    history, T_cw, K, gt = read_inputs(args.path)
     configs = [("anchored_ba", Config.from_preset("anchored_ba").final_ba)]
     configs += [(item, _final_ba_config(item)) for item in args.set]
     for label, cfg in configs:

@@ -552,11 +552,12 @@ def _turns_and_final_ba_inputs(seed, monkeypatch):
 
 def _ate_of(r, gt):
     """ATE (Sim(3)) of a refine_poses result over every frame, relative to the path."""
-    from mambavo.eval import Trajectory, ate
+    from mambavo.eval import ate
+    from mambavo.final_ba import refined_trajectory
 
-    assert len(r.T_cw) == len(gt), r.summary()
-    T_wc = np.linalg.inv(np.array([r.T_cw[i] for i in range(len(gt))]))
-    return ate(gt, Trajectory(T_wc, gt.timestamps)).rmse / gt.path_length
+    trajectory = refined_trajectory(r, gt.timestamps)
+    assert trajectory is not None, r.summary()
+    return ate(gt, trajectory).rmse / gt.path_length
 
 
 def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_percent(
@@ -633,13 +634,9 @@ def _captured_turns(name: str = "final_ba_turns_seed6.npz"):
     frames); the final BA on fixed tracks is repeatable."""
     from pathlib import Path
 
-    from mambavo.eval import Trajectory
+    from mambavo.final_ba import read_inputs
 
-    from mambavo.final_ba import inputs_from_arrays
-
-    with np.load(Path(__file__).parent / "data" / name, allow_pickle=False) as f:
-        a = {k: f[k] for k in f.files}
-    return (*inputs_from_arrays(a), Trajectory(a["gt_T_wc"], a["gt_timestamps"]))
+    return read_inputs(Path(__file__).parent / "data" / name)
 
 
 def test_track_history_round_trips_through_arrays():

@@ -65,7 +65,7 @@ from .vo_geometry import (bearings, dlt_points, from_pose7, robust_rotation_only
                           rotation_angle_deg, to_pose7)
 
 __all__ = ["TrackHistory", "FinalBAResult", "refine_poses", "inputs_to_arrays",
-           "inputs_from_arrays"]
+           "inputs_from_arrays", "read_inputs", "refined_trajectory"]
 
 #: A refined frame may not turn by more than this against the tracker's estimate: the
 #: tracker's rotations are good to a fraction of a degree, so a larger change means the
@@ -198,6 +198,31 @@ def inputs_from_arrays(arrays):
     of them, e.g. an ``np.load`` of the file)."""
     T_cw = {int(k): np.asarray(T) for k, T in zip(arrays["T_keys"], arrays["T_cw"])}
     return TrackHistory.from_arrays(arrays), T_cw, np.asarray(arrays["K"], np.float64)
+
+
+def read_inputs(path):
+    """``(history, T_cw, K, ground truth)`` from an ``.npz`` of :func:`inputs_to_arrays`'s
+    arrays (``benches/final_ba_inputs.py capture`` writes them with the ground truth as
+    ``gt_T_wc`` / ``gt_timestamps``; ``None`` where they are absent). No pickles."""
+    from .eval import Trajectory
+
+    with np.load(path, allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    gt = (Trajectory(arrays["gt_T_wc"], arrays["gt_timestamps"])
+          if "gt_T_wc" in arrays else None)
+    return (*inputs_from_arrays(arrays), gt)
+
+
+def refined_trajectory(result: "FinalBAResult", timestamps):
+    """The refined poses of frames ``0 .. len(timestamps) - 1`` as a T_wc trajectory
+    (``mambavo.eval.Trajectory``), ``None`` unless the result refined every one of them."""
+    from .eval import Trajectory
+
+    n = len(timestamps)
+    if any(i not in result.T_cw for i in range(n)):
+        return None
+    return Trajectory(np.linalg.inv(np.array([result.T_cw[i] for i in range(n)])),
+                      np.asarray(timestamps))
 
 
 @dataclass
@@ -417,23 +442,29 @@ def _start_from_poses(p: _Edges, last_edge: np.ndarray, T: np.ndarray, K) -> np.
     return _start_inverse_depths(depth)
 
 
-def _with_left_out(rows, cfg: FinalBAConfig, T: np.ndarray, solved: _Edges,
-                   solved_ids: np.ndarray, inverse_depth: np.ndarray, K):
-    """The problem over the same rows with the tracks the appearance filter left out
-    back in, and its starting inverse depths: a solved point keeps its own, a returning
-    one is triangulated (first and last view) with the poses ``T``. ``None`` when the
-    rows would change."""
+def _left_out_problem(rows, cfg: FinalBAConfig):
+    """``(edges, first edge, last edge)`` of the problem over the same rows with the
+    tracks the appearance filter left out back in (:func:`_edge_problem`); ``None`` when
+    the rows would change."""
     full = _edges(rows, replace(cfg, appearance_ratio=0.0), FinalBAResult())
     if full is None or [r[0] for r in full[0]] != [r[0] for r in rows]:
         return None
     _, frame, track, pix, structure = full
     edges, first, last = _edge_problem(frame, track, pix, structure)
-    ids = track[first]
+    return edges, track[first], last
+
+
+def _left_out_start(grown, T: np.ndarray, solved: _Edges, solved_ids: np.ndarray,
+                    inverse_depth: np.ndarray, K) -> np.ndarray:
+    """Starting inverse depths of the problem :func:`_left_out_problem` built: a solved
+    point keeps its own, a returning one is triangulated (first and last view) with the
+    poses ``T``."""
+    edges, ids, last = grown
     inv = _start_from_poses(edges, last, T, K)
     k = np.clip(np.searchsorted(solved_ids, ids), 0, len(solved_ids) - 1)
     same = (solved_ids[k] == ids) & (solved.host[k] == edges.host)
     inv[same] = inverse_depth[k[same]]
-    return edges, inv
+    return inv
 
 
 def _start_inverse_depths(z: np.ndarray) -> np.ndarray:
@@ -607,6 +638,10 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
                              point_hosts=p.host.astype(np.int64), host_pixels=p.host_pixels,
                              max_iterations=int(iterations))
 
+    def poses(r) -> np.ndarray:
+        """A solve's poses T_cw (F, 4, 4)."""
+        return from_pose7(np.asarray(r.poses_cw))
+
     T0 = _tracker_start(rows, placed_ok, R_chain)
     solves = []          # (result, start poses, which start)
     if T0 is not None:
@@ -645,7 +680,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
         active = _active_fraction(r, p)
         if active < _MIN_ACTIVE:
             return f"{active:.2f} active"
-        T = from_pose7(np.asarray(r.poses_cw))
+        T = poses(r)
         if not np.all(np.isfinite(T)):
             return "not finite"
         if start != "tracker":
@@ -665,6 +700,11 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     final_huber = float(cfg.final_huber_px or cfg.huber_px)
     retuned = final_huber != cfg.huber_px
 
+    # The problem with the left-out tracks back in depends on the rows only: built once
+    # for every hypothesis.
+    grown = _left_out_problem(rows, cfg) if (cfg.track_cauchy_px > 0 and cfg.reweigh_left_out
+                                             and out.left_out) else None
+
     def refined(res, T_start: np.ndarray, start: str) -> "_Refined":
         """The stages after the first solve, from ``res``."""
         res_initial, iterations, reweighted = float(res.initial_cost), int(res.iterations), 0
@@ -672,40 +712,37 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             # On from where it stopped (its poses and inverse depths), under the tighter
             # kernel when one is set; costs under another kernel do not compare, so then
             # only the solve's own checks decide.
-            more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
-                         cfg.final_iterations, huber=final_huber)
+            more = solve(poses(res), np.asarray(res.inverse_depth), cfg.final_iterations,
+                         huber=final_huber)
             if why_not(more, T_start, start) is None and (retuned or not better(res, more)):
                 res, iterations = more, iterations + int(more.iterations)
-        if cfg.track_cauchy_px > 0:
-            p = solved
-            if cfg.reweigh_left_out and out.left_out:
-                # The tracks the appearance filter left out come back, triangulated with
-                # the poses held: the filter keeps the starts' choice steady, the weights
-                # then keep a bad track from pulling.
-                grown = _with_left_out(rows, cfg, from_pose7(np.asarray(res.poses_cw)),
-                                       solved, track[first_edge],
-                                       np.asarray(res.inverse_depth), K)
-                if grown is not None:
-                    tri = solve(from_pose7(np.asarray(res.poses_cw)), grown[1],
-                                cfg.iterations, huber=final_huber, p=grown[0],
-                                n_fixed=len(rows))
-                    if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
-                        p, res = grown[0], tri
-                        iterations += int(tri.iterations)
-            for _ in range(_REWEIGHT_ROUNDS):
-                # Each round from the unweighted information and the latest residuals
-                # (IRLS); costs under other weights do not compare, so the solve's own
-                # checks decide.
-                w = _track_weights(res, p.info, p.point, p.n_points, float(cfg.track_cauchy_px))
-                if w is None:
-                    break
-                more = solve(from_pose7(np.asarray(res.poses_cw)), np.asarray(res.inverse_depth),
-                             cfg.final_iterations or cfg.iterations, huber=final_huber,
-                             track_weights=w, p=p)
-                if why_not(more, T_start, start, p) is not None:
-                    break
-                res, iterations = more, iterations + int(more.iterations)
-                reweighted += 1
+        if cfg.track_cauchy_px <= 0:
+            return _Refined(res, start, res_initial, iterations, reweighted)
+        p = solved
+        if grown is not None:
+            # The tracks the appearance filter left out come back, triangulated with the
+            # poses held: the filter keeps the starts' choice steady, the weights then
+            # keep a bad track from pulling.
+            inv = _left_out_start(grown, poses(res), solved, track[first_edge],
+                                  np.asarray(res.inverse_depth), K)
+            tri = solve(poses(res), inv, cfg.iterations, huber=final_huber, p=grown[0],
+                        n_fixed=len(rows))
+            if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
+                p, res = grown[0], tri
+                iterations += int(tri.iterations)
+        for _ in range(_REWEIGHT_ROUNDS):
+            # Each round from the unweighted information and the latest residuals (IRLS);
+            # costs under other weights do not compare, so the solve's own checks decide.
+            w = _track_weights(res, p.info, p.point, p.n_points, float(cfg.track_cauchy_px))
+            if w is None:
+                break
+            more = solve(poses(res), np.asarray(res.inverse_depth),
+                         cfg.final_iterations or cfg.iterations, huber=final_huber,
+                         track_weights=w, p=p)
+            if why_not(more, T_start, start, p) is not None:
+                break
+            res, iterations = more, iterations + int(more.iterations)
+            reweighted += 1
         return _Refined(res, start, res_initial, iterations, reweighted)
 
     # Each global start is one hypothesis against the tracker's start: the better first
@@ -732,8 +769,7 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
     out.iterations = best.iterations
     out.hypotheses = len(winners)
     out.status = str(res.status) if start == "tracker" else f"{res.status} ({start} start)"
-    T1 = from_pose7(np.asarray(res.poses_cw))
-    T1 = _gauge_to_tracker(T1, rows, placed_ok, first_fixed=rows[0][0] in placed_ok)
+    T1 = _gauge_to_tracker(poses(res), rows, placed_ok, first_fixed=rows[0][0] in placed_ok)
     if T1 is None:
         out.status = "refused (scale)"
         return out
