@@ -2,6 +2,8 @@
 solves it again under other settings, offline.
 
     python benches/final_ba_inputs.py capture --seed 9 --out tests/data/final_ba_turns_seed9.npz
+    python benches/final_ba_inputs.py capture --seed 2 --width 320 --height 240 \\
+        --rates 0.21 0.73 0.3 --out fr1_360_seed2.npz
     python benches/final_ba_inputs.py solve tests/data/final_ba_turns_seed9.npz \\
         --set track_cauchy_px=0 --set reweigh_left_out=false --set 'global_drift_deg=[]'
 
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Dict, List
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -36,10 +38,12 @@ from mambavo.eval import Trajectory, ate
 from mambavo.final_ba import inputs_to_arrays, read_inputs, refine_poses, refined_trajectory
 
 
-def capture(seed: int, width: int, height: int, motion: str, frames: int) -> Dict[str, np.ndarray]:
-    """The final BA's inputs of one ``anchored_ba`` run, as arrays."""
+def capture(seed: int, width: int, height: int, motion: str, frames: int,
+            rates: Optional[Sequence[float]] = None) -> Dict[str, np.ndarray]:
+    """The final BA's inputs of one ``anchored_ba`` run, as arrays (``rates``: the
+    generator's (translation m/s, yaw rad/s, pitch/roll rad) instead of the motion's)."""
     seq = make_sequence(seed, frames, width=width, height=height, motion=motion,
-                        scene="boxes", noise=1.0)
+                        scene="boxes", noise=1.0, rates=rates)
     seen: List[Dict[str, np.ndarray]] = []
     real = odometry_module.refine_poses
 
@@ -90,6 +94,9 @@ def main() -> None:
     c.add_argument("--height", type=int, default=480)
     c.add_argument("--motion", default="rotation")
     c.add_argument("--frames", type=int, default=90)
+    c.add_argument("--rates", type=float, nargs=3, default=None,
+                   metavar=("M_PER_S", "YAW_RAD_PER_S", "PITCH_ROLL_RAD"),
+                   help="the generator's rates (e.g. 0.21 0.73 0.3: TUM fr1/360's)")
     c.add_argument("--out", required=True)
     s = sub.add_parser("solve")
     s.add_argument("path")
@@ -97,7 +104,8 @@ def main() -> None:
                    help="final_ba options for one more solve (repeat for several)")
     args = ap.parse_args()
     if args.cmd == "capture":
-        arrays = capture(args.seed, args.width, args.height, args.motion, args.frames)
+        arrays = capture(args.seed, args.width, args.height, args.motion, args.frames,
+                         args.rates)
         np.savez_compressed(args.out, **arrays)
         print(f"{args.out}: {len(arrays['frame_index'])} frames, {len(arrays['ids'])} "
               f"observations; the run's ATE {100 * float(arrays['run_ate']):.2f} % of the path")

@@ -344,7 +344,7 @@ def test_finish_refines_the_trajectory_and_leaves_the_tracked_poses_alone():
 
 def test_anchored_ba_is_within_1_percent_on_the_fr360_rate_walk_at_640x480():
     """The rotation-heavy walk at TUM fr1/360's rates, seed 8 at 640x480: the anchored
-    tracker 1.41 %, with the final BA 0.31 % of the path (session 15; README)."""
+    tracker 1.41 %, with the final BA 0.31 % of the path (session 15; docs/accuracy_history.md)."""
     from mambavo.eval import ate
 
     _, res, gt = _anchored_ba_on_turns(8, rates=(0.21, 0.73, 0.3))
@@ -357,7 +357,7 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
     """The generator's rotation-heavy preset (2.2 rad/s yaw, 0.12 m/s), seed 0 at
     640x480: the tracker bootstraps only at frame 63 (reference 50) and, without the
     top-up and the global starts, places 40 of 90 frames (14.3 %); with them the final BA
-    places all 90, 0.42-0.51 % of the path (sessions 17-19; README). Which start wins
+    places all 90, 0.42-0.51 % of the path (sessions 17-19; docs/accuracy_history.md). Which start wins
     depends on the box's tracks: the global one on session 17's, the tracker's (its
     unplaced frames turned by the chained rotations) on session 19's."""
     from mambavo.eval import ate
@@ -567,7 +567,7 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
     (``frontend.structure_tensor``) and refines its winner under ``final_huber_px``
     (0.3 px). Without the track reweighting 0.29 %; the same tracks weighed alike then
     end at 0.52 %, and without the refinement at 1.70 % (session 19's tracks, with
-    cornerSubPix off IPP; session 17's: 0.27 / 1.34 / 1.88 %; README)."""
+    cornerSubPix off IPP; session 17's: 0.27 / 1.34 / 1.88 %; docs/accuracy_history.md)."""
     from dataclasses import replace
 
     from mambavo.eval import ate
@@ -591,7 +591,7 @@ def test_structure_weights_and_the_tight_kernel_bring_a_2_2_rad_s_run_within_1_p
 def test_the_track_reweighting_brings_a_2_2_rad_s_run_within_1_percent(monkeypatch):
     """Seed 8 of the 2.2 rad/s preset at 640x480: 0.87 % of the path with ``anchored_ba``
     and its per-track Cauchy reweighting (``track_cauchy_px`` 0.1 px), 1.81 % on the same
-    tracks without it (session 19, tracks without IPP's cornerSubPix; README)."""
+    tracks without it (session 19, tracks without IPP's cornerSubPix; docs/accuracy_history.md)."""
     from dataclasses import replace
 
     from mambavo.eval import ate
@@ -610,7 +610,7 @@ def test_the_left_out_tracks_back_in_the_reweighting_bring_seed_9_within_1_perce
     """Seed 9 of the 2.2 rad/s preset at 640x480: 0.63 % of the path with ``anchored_ba``,
     whose reweighting rounds take back the tracks the appearance filter left out
     (``reweigh_left_out``); 1.04 % on the same tracks without them (session 19, tracks
-    without IPP's cornerSubPix; session 18's box, with it: 0.30 / 1.01 %; README)."""
+    without IPP's cornerSubPix; session 18's box, with it: 0.30 / 1.01 %; docs/accuracy_history.md)."""
     from dataclasses import replace
 
     from mambavo.eval import ate

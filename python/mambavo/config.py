@@ -600,7 +600,7 @@ def _anchored() -> Config:
     camera turns. Measured (session 10, OpenCV 5.1, the shared 2-core box): tartanair
     0.048 m, kitti06 0.026 m, hololens 0.442 m against the default's 0.141 / 0.043 /
     0.416 m, and within 1 % on 6 of 10 rotation-heavy sequences at TUM fr1/360's rates
-    (the default: 1), at a lower frame rate (README, accuracy)."""
+    (the default: 1), at a lower frame rate (README, accuracy; docs/accuracy_history.md)."""
     return Config(
         frontend=FrontendConfig(anchor_refine=True, anchor_warp="affine"),
         init=InitConfig(planar_decision_deg=2.0, planar_decision_frames=3),
@@ -614,7 +614,7 @@ def _anchored_ba() -> Config:
     ``track`` returns are the same, the trajectory of ``finish`` is refined. Measured
     (session 15, the shared 2-core box): within 1 % on all 10 rotation-heavy sequences
     at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
-    640x480, mixed at 320x240 (README, accuracy). Session 17, with the 0.3 px refinement:
+    640x480, mixed at 320x240 (README, accuracy; docs/accuracy_history.md). Session 17, with the 0.3 px refinement:
     7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
     run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
     1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
