@@ -527,3 +527,84 @@ pub fn triangulate(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn uniform(rng: &mut SplitMix64, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// `n` correspondences of a scene (planar or not) seen from two cameras, `outliers` of
+    /// them replaced by random pixels, 0.5 px of noise on the rest.
+    fn pair(seed: u64, n: usize, outliers: f64, planar: bool) -> (Vec<Vector2<f64>>, Vec<Vector2<f64>>, Pinhole) {
+        let k = Pinhole { fx: 500.0, fy: 500.0, cx: 320.0, cy: 240.0 };
+        let mut rng = SplitMix64::new(seed);
+        let r = SO3::exp(&Vector3::new(0.02, -0.05, 0.01)).matrix();
+        let t = Vector3::new(0.3, 0.05, 0.02);
+        let (mut p1, mut p2) = (Vec::new(), Vec::new());
+        while p1.len() < n {
+            let x = uniform(&mut rng, -0.6, 0.6);
+            let y = uniform(&mut rng, -0.45, 0.45);
+            let z = if planar { 4.0 + 0.5 * x } else { uniform(&mut rng, 2.0, 8.0) };
+            let x1 = Vector3::new(x * z, y * z, z);
+            let x2 = r * x1 + t;
+            let px = |q: &Vector3<f64>, rng: &mut SplitMix64| {
+                Vector2::new(k.fx * q.x / q.z + k.cx + uniform(rng, -0.5, 0.5),
+                             k.fy * q.y / q.z + k.cy + uniform(rng, -0.5, 0.5))
+            };
+            let a = px(&x1, &mut rng);
+            let mut b = px(&x2, &mut rng);
+            if uniform(&mut rng, 0.0, 1.0) < outliers {
+                b = Vector2::new(uniform(&mut rng, 0.0, 640.0), uniform(&mut rng, 0.0, 480.0));
+            }
+            p1.push(a);
+            p2.push(b);
+        }
+        (p1, p2, k)
+    }
+
+    /// Scoring samples ahead in parallel batches must not change what the LO-RANSAC
+    /// finds: the same motion / homography bit for bit, the same inliers and the same
+    /// number of samples as the one-sample-at-a-time loop, at any outlier rate.
+    #[test]
+    fn batched_ransac_equals_the_serial_loop() {
+        for (seed, outliers, planar) in
+            [(1, 0.2, false), (2, 0.6, false), (3, 0.8, false), (4, 0.3, true), (5, 0.75, true), (6, 0.0, false)]
+        {
+            let (p1, p2, k) = pair(seed, 180, outliers, planar);
+            let v = Views::new(&p1, &p2, &k, &k);
+            let s = RansacSettings {
+                th2: 1.0,
+                cauchy2: 0.25,
+                confidence: 0.999,
+                min_iterations: 0,
+                max_iterations: 3000,
+                seed,
+                refine: true,
+            };
+            let serial = essential::ransac_batched(&v, &s, 1);
+            assert!(serial.motion.is_some(), "seed {seed}: no essential matrix");
+            for batch in [3, 128] {
+                let b = essential::ransac_batched(&v, &s, batch);
+                assert_eq!(b.motion, serial.motion, "seed {seed}, batch {batch}");
+                assert_eq!(b.inliers, serial.inliers, "seed {seed}, batch {batch}");
+                assert_eq!(b.iterations, serial.iterations, "seed {seed}, batch {batch}");
+            }
+            let sh = RansacSettings { th2: 1.56, ..s };
+            let serial = homography::ransac_batched(&v, &sh, 1);
+            assert!(serial.h.is_some(), "seed {seed}: no homography");
+            for batch in [3, 128] {
+                let b = homography::ransac_batched(&v, &sh, batch);
+                assert_eq!(b.h, serial.h, "seed {seed}, batch {batch}");
+                assert_eq!(b.inliers, serial.inliers, "seed {seed}, batch {batch}");
+                assert_eq!(b.iterations, serial.iterations, "seed {seed}, batch {batch}");
+            }
+            if outliers >= 0.6 {
+                assert!(serial.iterations > 100, "seed {seed}: {} samples: too easy to test", serial.iterations);
+            }
+        }
+    }
+}

@@ -266,48 +266,107 @@ const LO_ITERATIONS: usize = 3;
 const LO_WINDOW: f64 = 1.1;
 const FINAL_ITERATIONS: usize = 20;
 
+/// One essential-matrix hypothesis of a sample, evaluated ahead of the serial pass of
+/// [`ransac_batched`]: its MSAC cost (∞ above the bound it was scored with) and, when that
+/// cost was under the bound, the locally optimised motion and its cost (None: no motion
+/// puts the sample in front of both cameras).
+struct Hypothesis {
+    cost: f64,
+    optimised: Option<(Motion, f64)>,
+}
+
+/// The hypotheses of one sample, scored against `bound` (local optimisation on those
+/// under it). Pure in its arguments, so samples can be scored in any order or in parallel.
+fn hypotheses(v: &Views, idx: &[usize; 5], th2: f64, bound: f64) -> Vec<Hypothesis> {
+    let q1 = idx.map(|i| v.x1[i]);
+    let q2 = idx.map(|i| v.x2[i]);
+    let mut es: Vec<Matrix3<f64>> = Vec::with_capacity(10);
+    five_point(&q1, &q2, &mut es);
+    es.iter()
+        .map(|e| {
+            let c = msac(v, e, th2, bound);
+            if c >= bound {
+                return Hypothesis { cost: c, optimised: None };
+            }
+            // The motion with all five sample points in front of both cameras.
+            let m = decompose_essential(e).into_iter().find(|m| {
+                (0..5).all(|k| ray_depths(m, &q1[k], &q2[k]).is_some_and(|(a, b)| a > 0.0 && b > 0.0))
+            });
+            let optimised = m.map(|m| {
+                let lo = refine(v, &m, Loss::Truncated(th2), LO_ITERATIONS);
+                let lo_cost = cost(v, &lo, Loss::Truncated(th2));
+                if lo_cost < c {
+                    (lo, lo_cost)
+                } else {
+                    (m, c)
+                }
+            });
+            Hypothesis { cost: c, optimised }
+        })
+        .collect()
+}
+
+/// Samples scored ahead per batch at most; the first batches are small because until a
+/// good model is known every hypothesis passes the bound and is optimised.
+const MAX_BATCH: usize = 128;
+const FIRST_BATCH: usize = 8;
+/// Below this many correspondences a batch is scored on the calling thread (the work per
+/// sample is too small to pay for the hand-off).
+const PARALLEL_MIN_POINTS: usize = 40;
+
 pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
+    ransac_batched(v, s, MAX_BATCH)
+}
+
+/// LO-RANSAC that scores up to `max_batch` samples ahead (in parallel) and then takes
+/// them in sample order exactly as the one-sample-at-a-time loop would: a sample is scored
+/// against the bound at the start of its batch, which is never tighter than the bound the
+/// serial loop has when it reaches it (the best cost only falls), and the partial MSAC sums
+/// only grow, so every hypothesis the serial loop would keep has the same cost and the
+/// same optimised motion here, and every one it would drop is dropped. The result does not
+/// depend on `max_batch` or the number of threads (`max_batch = 1` is the serial loop).
+pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) -> EssentialFit {
+    use rayon::prelude::*;
     let n = v.len();
     let mut rng = sampler(s.seed);
-    let mut es: Vec<Matrix3<f64>> = Vec::with_capacity(10);
     let mut best: Option<Motion> = None;
     let mut best_cost = f64::INFINITY;
     let mut needed = s.max_iterations;
     let mut iterations = 0;
-    while iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed) {
-        iterations += 1;
-        let idx = rng.sample::<5>(n);
-        let q1 = idx.map(|i| v.x1[i]);
-        let q2 = idx.map(|i| v.x2[i]);
-        five_point(&q1, &q2, &mut es);
-        for e in &es {
-            let bound = best_cost * LO_WINDOW;
-            let c = msac(v, e, s.th2, bound);
-            if c >= bound {
-                continue;
+    let mut batch = FIRST_BATCH.min(max_batch.max(1));
+    let go_on = |iterations: usize, needed: usize| {
+        iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed)
+    };
+    'outer: while go_on(iterations, needed) {
+        // The serial loop draws at most this many more samples before it stops.
+        let left = s.max_iterations.min(needed.max(s.min_iterations)) - iterations;
+        let samples: Vec<[usize; 5]> = (0..batch.min(left)).map(|_| rng.sample::<5>(n)).collect();
+        let bound = best_cost * LO_WINDOW;
+        let scored: Vec<Vec<Hypothesis>> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
+            samples.par_iter().map(|idx| hypotheses(v, idx, s.th2, bound)).collect()
+        } else {
+            samples.iter().map(|idx| hypotheses(v, idx, s.th2, bound)).collect()
+        };
+        for sample in &scored {
+            if !go_on(iterations, needed) {
+                break 'outer;
             }
-            // The motion with all five sample points in front of both cameras.
-            let Some(m) = decompose_essential(e).into_iter().find(|m| {
-                (0..5).all(|k| ray_depths(m, &q1[k], &q2[k]).is_some_and(|(a, b)| a > 0.0 && b > 0.0))
-            }) else {
-                continue;
-            };
-            let mut model = m;
-            let mut mc = c;
-            let lo = refine(v, &model, Loss::Truncated(s.th2), LO_ITERATIONS);
-            let lo_cost = cost(v, &lo, Loss::Truncated(s.th2));
-            if lo_cost < mc {
-                model = lo;
-                mc = lo_cost;
+            iterations += 1;
+            for h in sample {
+                if h.cost >= best_cost * LO_WINDOW {
+                    continue;
+                }
+                let Some((model, mc)) = h.optimised else { continue };
+                if mc >= best_cost {
+                    continue;
+                }
+                best_cost = mc;
+                best = Some(model);
+                let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
+                needed = required_iterations(k as f64 / n as f64, 5, s.confidence, s.max_iterations);
             }
-            if mc >= best_cost {
-                continue;
-            }
-            best_cost = mc;
-            best = Some(model);
-            let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
-            needed = required_iterations(k as f64 / n as f64, 5, s.confidence, s.max_iterations);
         }
+        batch = (2 * batch).min(max_batch.max(1));
     }
     let Some(mut m) = best else {
         return EssentialFit { motion: None, inliers: vec![false; n], iterations };

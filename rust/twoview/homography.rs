@@ -138,41 +138,91 @@ pub struct HomographyFit {
     pub iterations: usize,
 }
 
+/// One sample's homography scored ahead of the serial pass of [`ransac_batched`]: its MSAC
+/// cost (∞ above the bound it was scored with, or no model) and, under the bound, the
+/// locally optimised homography and its cost.
+struct Hypothesis {
+    cost: f64,
+    optimised: Option<(Matrix3<f64>, f64)>,
+}
+
+/// Pure in its arguments, so samples can be scored in any order or in parallel.
+fn hypothesis(v: &Views, idx: &[usize; 4], th2: f64, bound: f64) -> Hypothesis {
+    let none = Hypothesis { cost: f64::INFINITY, optimised: None };
+    let Some(h) = four_point(&idx.map(|i| v.x1[i].xy()), &idx.map(|i| v.x2[i].xy())) else {
+        return none;
+    };
+    let Some(hinv) = h.try_inverse() else { return none };
+    let c = msac(v, &h, &hinv, th2, bound);
+    if c >= bound {
+        return Hypothesis { cost: c, optimised: None };
+    }
+    let mut model = h;
+    let mut model_cost = c;
+    // Local optimisation: re-fit on the inliers while that lowers the cost.
+    for _ in 0..4 {
+        let mask = inlier_mask(v, &model, th2);
+        let Some(lo) = dlt(v, &mask) else { break };
+        let lc = cost(v, &lo, th2);
+        if lc < model_cost {
+            model = lo;
+            model_cost = lc;
+        } else {
+            break;
+        }
+    }
+    Hypothesis { cost: c, optimised: Some((model, model_cost)) }
+}
+
+const MAX_BATCH: usize = 128;
+const FIRST_BATCH: usize = 8;
+const PARALLEL_MIN_POINTS: usize = 40;
+
 pub fn ransac(v: &Views, s: &super::essential::RansacSettings) -> HomographyFit {
+    ransac_batched(v, s, MAX_BATCH)
+}
+
+/// Four-point LO-RANSAC scoring up to `max_batch` samples ahead (in parallel), then taking
+/// them in sample order as the one-sample-at-a-time loop would (the argument of
+/// `essential::ransac_batched`: a batch's bound is never tighter than the serial loop's and
+/// the partial MSAC sums only grow). The result does not depend on `max_batch` or the
+/// number of threads.
+pub(super) fn ransac_batched(v: &Views, s: &super::essential::RansacSettings, max_batch: usize) -> HomographyFit {
+    use rayon::prelude::*;
     let n = v.len();
     let mut rng = sampler(s.seed);
     let mut best: Option<Matrix3<f64>> = None;
     let mut best_cost = f64::INFINITY;
     let mut needed = s.max_iterations;
     let mut iterations = 0;
-    while iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed) {
-        iterations += 1;
-        let idx = rng.sample::<4>(n);
-        let Some(h) = four_point(&idx.map(|i| v.x1[i].xy()), &idx.map(|i| v.x2[i].xy())) else {
-            continue;
+    let mut batch = FIRST_BATCH.min(max_batch.max(1));
+    let go_on = |iterations: usize, needed: usize| {
+        iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed)
+    };
+    'outer: while go_on(iterations, needed) {
+        let left = s.max_iterations.min(needed.max(s.min_iterations)) - iterations;
+        let samples: Vec<[usize; 4]> = (0..batch.min(left)).map(|_| rng.sample::<4>(n)).collect();
+        let bound = best_cost;
+        let scored: Vec<Hypothesis> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
+            samples.par_iter().map(|idx| hypothesis(v, idx, s.th2, bound)).collect()
+        } else {
+            samples.iter().map(|idx| hypothesis(v, idx, s.th2, bound)).collect()
         };
-        let Some(hinv) = h.try_inverse() else { continue };
-        let c = msac(v, &h, &hinv, s.th2, best_cost);
-        if c >= best_cost {
-            continue;
-        }
-        let mut model = h;
-        best_cost = c;
-        // Local optimisation: re-fit on the inliers while that lowers the cost.
-        for _ in 0..4 {
-            let mask = inlier_mask(v, &model, s.th2);
-            let Some(lo) = dlt(v, &mask) else { break };
-            let lc = cost(v, &lo, s.th2);
-            if lc < best_cost {
-                model = lo;
-                best_cost = lc;
-            } else {
-                break;
+        for h in &scored {
+            if !go_on(iterations, needed) {
+                break 'outer;
             }
+            iterations += 1;
+            if h.cost >= best_cost {
+                continue;
+            }
+            let Some((model, model_cost)) = h.optimised else { continue };
+            best_cost = model_cost;
+            best = Some(model);
+            let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
+            needed = required_iterations(k as f64 / n as f64, 4, s.confidence, s.max_iterations);
         }
-        best = Some(model);
-        let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
-        needed = required_iterations(k as f64 / n as f64, 4, s.confidence, s.max_iterations);
+        batch = (2 * batch).min(max_batch.max(1));
     }
     match best {
         Some(h) => {
