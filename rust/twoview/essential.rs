@@ -308,28 +308,33 @@ fn hypotheses(v: &Views, idx: &[usize; 5], th2: f64, bound: f64) -> Vec<Hypothes
 
 /// Samples scored ahead per batch at most; the first batches are small because until a
 /// good model is known every hypothesis passes the bound and is optimised.
-const MAX_BATCH: usize = 128;
+pub(super) const MAX_BATCH: usize = 128;
 const FIRST_BATCH: usize = 8;
 /// Below this many correspondences a batch is scored on the calling thread (the work per
 /// sample is too small to pay for the hand-off).
 const PARALLEL_MIN_POINTS: usize = 40;
 
-pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
-    ransac_batched(v, s, MAX_BATCH)
-}
-
-/// LO-RANSAC that scores up to `max_batch` samples ahead (in parallel) and then takes
-/// them in sample order exactly as the one-sample-at-a-time loop would: a sample is scored
-/// against the bound at the start of its batch, which is never tighter than the bound the
-/// serial loop has when it reaches it (the best cost only falls), and the partial MSAC sums
-/// only grow, so every hypothesis the serial loop would keep has the same cost and the
-/// same optimised motion here, and every one it would drop is dropped. The result does not
-/// depend on `max_batch` or the number of threads (`max_batch = 1` is the serial loop).
-pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) -> EssentialFit {
+/// The sample loop of the essential-matrix and homography LO-RANSACs: draws `K`-point
+/// samples of `n` correspondences, scores up to `max_batch` of them ahead with
+/// `score(sample, best cost)` (pure, so in parallel), then hands them in sample order to
+/// `take(scored, &mut best cost)`, which keeps a new best model and returns its inlier
+/// count for the adaptive stopping rule. Returns the number of samples taken.
+///
+/// This is exactly the one-sample-at-a-time loop: a sample is scored against the best
+/// cost at the start of its batch, never lower than the one the serial loop has when it
+/// reaches the sample (the best cost only falls), and partial MSAC sums only grow, so every
+/// hypothesis the serial loop keeps gets the same cost and local optimum here, and every one
+/// it drops is dropped by `take`. Results do not depend on `max_batch` (1: the serial loop)
+/// or the number of threads.
+pub(super) fn sample_loop<const K: usize, H: Send>(
+    n: usize,
+    s: &RansacSettings,
+    max_batch: usize,
+    score: impl Fn(&[usize; K], f64) -> H + Sync,
+    mut take: impl FnMut(&H, &mut f64) -> Option<usize>,
+) -> usize {
     use rayon::prelude::*;
-    let n = v.len();
     let mut rng = sampler(s.seed);
-    let mut best: Option<Motion> = None;
     let mut best_cost = f64::INFINITY;
     let mut needed = s.max_iterations;
     let mut iterations = 0;
@@ -337,37 +342,61 @@ pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) ->
     let go_on = |iterations: usize, needed: usize| {
         iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed)
     };
-    'outer: while go_on(iterations, needed) {
+    while go_on(iterations, needed) {
         // The serial loop draws at most this many more samples before it stops.
         let left = s.max_iterations.min(needed.max(s.min_iterations)) - iterations;
-        let samples: Vec<[usize; 5]> = (0..batch.min(left)).map(|_| rng.sample::<5>(n)).collect();
-        let bound = best_cost * LO_WINDOW;
-        let scored: Vec<Vec<Hypothesis>> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
-            samples.par_iter().map(|idx| hypotheses(v, idx, s.th2, bound)).collect()
+        let samples: Vec<[usize; K]> = (0..batch.min(left)).map(|_| rng.sample::<K>(n)).collect();
+        let bound = best_cost;
+        let scored: Vec<H> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
+            samples.par_iter().map(|idx| score(idx, bound)).collect()
         } else {
-            samples.iter().map(|idx| hypotheses(v, idx, s.th2, bound)).collect()
+            samples.iter().map(|idx| score(idx, bound)).collect()
         };
-        for sample in &scored {
+        for h in &scored {
             if !go_on(iterations, needed) {
-                break 'outer;
+                return iterations;
             }
             iterations += 1;
-            for h in sample {
-                if h.cost >= best_cost * LO_WINDOW {
-                    continue;
-                }
-                let Some((model, mc)) = h.optimised else { continue };
-                if mc >= best_cost {
-                    continue;
-                }
-                best_cost = mc;
-                best = Some(model);
-                let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
-                needed = required_iterations(k as f64 / n as f64, 5, s.confidence, s.max_iterations);
+            if let Some(k) = take(h, &mut best_cost) {
+                needed = required_iterations(k as f64 / n as f64, K as i32, s.confidence, s.max_iterations);
             }
         }
         batch = (2 * batch).min(max_batch.max(1));
     }
+    iterations
+}
+
+pub fn ransac(v: &Views, s: &RansacSettings) -> EssentialFit {
+    ransac_batched(v, s, MAX_BATCH)
+}
+
+/// LO-RANSAC over [`sample_loop`] (`max_batch` samples scored ahead; the result does not
+/// depend on it).
+pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) -> EssentialFit {
+    let n = v.len();
+    let mut best: Option<Motion> = None;
+    let iterations = sample_loop::<5, Vec<Hypothesis>>(
+        n,
+        s,
+        max_batch,
+        |idx, best_cost| hypotheses(v, idx, s.th2, best_cost * LO_WINDOW),
+        |sample, best_cost| {
+            let mut kept = None;
+            for h in sample {
+                if h.cost >= *best_cost * LO_WINDOW {
+                    continue;
+                }
+                let Some((model, mc)) = h.optimised else { continue };
+                if mc >= *best_cost {
+                    continue;
+                }
+                *best_cost = mc;
+                best = Some(model);
+                kept = Some(inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count());
+            }
+            kept
+        },
+    );
     let Some(mut m) = best else {
         return EssentialFit { motion: None, inliers: vec![false; n], iterations };
     };

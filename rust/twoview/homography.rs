@@ -6,7 +6,6 @@
 use super::essential::Motion;
 use super::five_point::null_space;
 use super::Views;
-use crate::pnp::ransac::{required_iterations, sampler};
 use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector2, Vector3};
 
 /// Squared transfer errors (pixels²) of correspondence `i`: image 2 under `h`, image 1
@@ -174,56 +173,30 @@ fn hypothesis(v: &Views, idx: &[usize; 4], th2: f64, bound: f64) -> Hypothesis {
     Hypothesis { cost: c, optimised: Some((model, model_cost)) }
 }
 
-const MAX_BATCH: usize = 128;
-const FIRST_BATCH: usize = 8;
-const PARALLEL_MIN_POINTS: usize = 40;
-
 pub fn ransac(v: &Views, s: &super::essential::RansacSettings) -> HomographyFit {
-    ransac_batched(v, s, MAX_BATCH)
+    ransac_batched(v, s, super::essential::MAX_BATCH)
 }
 
-/// Four-point LO-RANSAC scoring up to `max_batch` samples ahead (in parallel), then taking
-/// them in sample order as the one-sample-at-a-time loop would (the argument of
-/// `essential::ransac_batched`: a batch's bound is never tighter than the serial loop's and
-/// the partial MSAC sums only grow). The result does not depend on `max_batch` or the
-/// number of threads.
+/// Four-point LO-RANSAC over `essential::sample_loop` (`max_batch` samples scored ahead;
+/// the result does not depend on it).
 pub(super) fn ransac_batched(v: &Views, s: &super::essential::RansacSettings, max_batch: usize) -> HomographyFit {
-    use rayon::prelude::*;
     let n = v.len();
-    let mut rng = sampler(s.seed);
     let mut best: Option<Matrix3<f64>> = None;
-    let mut best_cost = f64::INFINITY;
-    let mut needed = s.max_iterations;
-    let mut iterations = 0;
-    let mut batch = FIRST_BATCH.min(max_batch.max(1));
-    let go_on = |iterations: usize, needed: usize| {
-        iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed)
-    };
-    'outer: while go_on(iterations, needed) {
-        let left = s.max_iterations.min(needed.max(s.min_iterations)) - iterations;
-        let samples: Vec<[usize; 4]> = (0..batch.min(left)).map(|_| rng.sample::<4>(n)).collect();
-        let bound = best_cost;
-        let scored: Vec<Hypothesis> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
-            samples.par_iter().map(|idx| hypothesis(v, idx, s.th2, bound)).collect()
-        } else {
-            samples.iter().map(|idx| hypothesis(v, idx, s.th2, bound)).collect()
-        };
-        for h in &scored {
-            if !go_on(iterations, needed) {
-                break 'outer;
+    let iterations = super::essential::sample_loop::<4, Hypothesis>(
+        n,
+        s,
+        max_batch,
+        |idx, best_cost| hypothesis(v, idx, s.th2, best_cost),
+        |h, best_cost| {
+            if h.cost >= *best_cost {
+                return None;
             }
-            iterations += 1;
-            if h.cost >= best_cost {
-                continue;
-            }
-            let Some((model, model_cost)) = h.optimised else { continue };
-            best_cost = model_cost;
+            let (model, model_cost) = h.optimised?;
+            *best_cost = model_cost;
             best = Some(model);
-            let k = inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count();
-            needed = required_iterations(k as f64 / n as f64, 4, s.confidence, s.max_iterations);
-        }
-        batch = (2 * batch).min(max_batch.max(1));
-    }
+            Some(inlier_mask(v, &model, s.th2).iter().filter(|b| **b).count())
+        },
+    );
     match best {
         Some(h) => {
             let mask = inlier_mask(v, &h, s.th2);
