@@ -585,25 +585,22 @@ mod tests {
                 seed,
                 refine: true,
             };
-            let serial = essential::ransac_batched(&v, &s, 1);
-            assert!(serial.motion.is_some(), "seed {seed}: no essential matrix");
-            for batch in [3, 128] {
-                let b = essential::ransac_batched(&v, &s, batch);
-                assert_eq!(b.motion, serial.motion, "seed {seed}, batch {batch}");
-                assert_eq!(b.inliers, serial.inliers, "seed {seed}, batch {batch}");
-                assert_eq!(b.iterations, serial.iterations, "seed {seed}, batch {batch}");
-            }
             let sh = RansacSettings { th2: 1.56, ..s };
-            let serial = homography::ransac_batched(&v, &sh, 1);
-            assert!(serial.h.is_some(), "seed {seed}: no homography");
+            // (motion, inliers, samples) of both models with `batch` samples scored ahead.
+            let fits = |batch: usize| {
+                let e = essential::ransac_batched(&v, &s, batch);
+                let h = homography::ransac_batched(&v, &sh, batch);
+                ((e.motion, e.inliers, e.iterations), (h.h, h.inliers, h.iterations))
+            };
+            let serial = fits(1);
+            assert!(serial.0 .0.is_some(), "seed {seed}: no essential matrix");
+            assert!(serial.1 .0.is_some(), "seed {seed}: no homography");
             for batch in [3, 128] {
-                let b = homography::ransac_batched(&v, &sh, batch);
-                assert_eq!(b.h, serial.h, "seed {seed}, batch {batch}");
-                assert_eq!(b.inliers, serial.inliers, "seed {seed}, batch {batch}");
-                assert_eq!(b.iterations, serial.iterations, "seed {seed}, batch {batch}");
+                assert_eq!(fits(batch), serial, "seed {seed}, batch {batch}");
             }
+            let serial = &serial.1;
             if outliers >= 0.6 {
-                assert!(serial.iterations > 100, "seed {seed}: {} samples: too easy to test", serial.iterations);
+                assert!(serial.2 > 100, "seed {seed}: {} samples: too easy to test", serial.2);
             }
         }
     }

@@ -609,21 +609,22 @@ def _anchored() -> Config:
 
 
 def _anchored_ba() -> Config:
-    """``anchored`` and the final bundle adjustment over the last 300 frames' tracks
-    when the trajectory is read (``final_ba``; ``Odometry.finish``): the poses that
-    ``track`` returns are the same, the trajectory of ``finish`` is refined. Measured
+    """``anchored`` and the final bundle adjustment over the last 300 frames' tracks when the
+    trajectory is read (``final_ba``; ``Odometry.finish``): the poses that ``track``
+    returns are ``anchored``'s (but for the tracks ``init.top_up_tracks`` adds on fast
+    turns while initialising), the trajectory of ``finish`` is refined. Measured
     (session 15, the shared 2-core box): within 1 % on all 10 rotation-heavy sequences
     at TUM fr1/360's rates at 640x480 (``anchored``: 8), better on slow motion at
-    640x480, mixed at 320x240 (README, accuracy; docs/accuracy_history.md). Session 17, with the 0.3 px refinement:
-    7 of 10 seeds of the 2.2 rad/s preset at 640x480 and every slow and fast synthetic
-    run at both sizes within 1 %; with the structure weights 6 of 10 (seeds 1 / 9 at
-    1.18 / 1.01 %), better on average and on the real and fr1/360-rate rows. Session 18,
-    with the per-track reweighting (``track_cauchy_px`` 0.1): 7 of 10, lower on 56 of the
-    62 synthetic runs; with the left-out tracks back in it (``reweigh_left_out``) 8 of 10,
-    and 9 of 10 at fr1/360's rates at 320x240. Session 20, with starts whose rotations
-    carry a drift of -2 / +2 deg (``global_drift_deg``): 9 of 10 at 640x480 (seed 5
-    4.49 -> 0.42 %), the other synthetic and the real rows unchanged, ``finish`` up to
-    5.6x slower on those runs."""
+    640x480, mixed at 320x240 (README, accuracy; docs/accuracy_history.md). Session 17,
+    with the 0.3 px refinement: 7 of 10 seeds of the 2.2 rad/s preset at 640x480 and
+    every slow and fast synthetic run at both sizes within 1 %; with the structure
+    weights 6 of 10 (seeds 1 / 9 at 1.18 / 1.01 %), better on average and on the real
+    and fr1/360-rate rows. Session 18, with the per-track reweighting
+    (``track_cauchy_px`` 0.1): 7 of 10, lower on 56 of the 62 synthetic runs; with the
+    left-out tracks back in it (``reweigh_left_out``) 8 of 10, and 9 of 10 at fr1/360's
+    rates at 320x240. Session 20, with starts whose rotations carry a drift of -2 / +2
+    deg (``global_drift_deg``): 9 of 10 at 640x480 (seed 5 4.49 -> 0.42 %), the other
+    synthetic and the real rows unchanged, ``finish`` up to 5.6x slower on those runs."""
     cfg = _anchored()
     # 300: 13.5 s in finish() with the global start (the bootstrap in the history) and
     # ~8 MiB of history (640x480, structure tensors included); 1,000 frames took 80 s.

@@ -723,9 +723,10 @@ def refine_poses(history: TrackHistory, T_cw: Dict[int, np.ndarray], K,
             # The tracks the appearance filter left out come back, triangulated with the
             # poses held: the filter keeps the starts' choice steady, the weights then
             # keep a bad track from pulling.
-            inv = _left_out_start(grown, poses(res), solved, track[first_edge],
+            T_res = poses(res)
+            inv = _left_out_start(grown, T_res, solved, track[first_edge],
                                   np.asarray(res.inverse_depth), K)
-            tri = solve(poses(res), inv, cfg.iterations, huber=final_huber, p=grown[0],
+            tri = solve(T_res, inv, cfg.iterations, huber=final_huber, p=grown[0],
                         n_fixed=len(rows))
             if np.isfinite(tri.final_cost) and np.all(np.isfinite(tri.inverse_depth)):
                 p, res = grown[0], tri
