@@ -10,7 +10,8 @@
 
 Rows: the real development sequences in ``../shared/data/sequences`` (when present) and
 synthetic sequences from :mod:`mambavo.data.synthetic` (320x240 or ``--size``, 90 frames, room with
-boxes, noise sigma 1; slow, fast and rotation-heavy motion; seeds from the command line).
+boxes, noise sigma 1; slow, fast and rotation-heavy motion; seeds from the command line;
+``--supersample 2``: 2 x 2 rays per pixel, averaged).
 Columns: front end x refinement. Each cell: ATE RMSE after Sim(3) alignment over **all**
 frames (``mambavo.eval.ate``, as ``evo_ape -as``), as metres and as % of the ground-truth
 path length, and how many frames were placed. A configuration the installation cannot run
@@ -77,6 +78,10 @@ def main(argv=None) -> int:
                         "0.21 0.73 0.3 (TUM fr1/360's)")
     p.add_argument("--size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"),
                    help="synthetic image size (the same 70 deg field of view)")
+    p.add_argument("--supersample", type=int, default=1, metavar="S",
+                   help="synthetic rendering with S x S rays per pixel, averaged (1: one "
+                        "ray per pixel, which aliases fine texture; 2: as a sensor's "
+                        "pixel area, README accuracy)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
@@ -93,7 +98,8 @@ def main(argv=None) -> int:
         for seed in args.synthetic_seeds:
             seq = make_sequence(seed=seed, num_frames=90, width=args.size[0],
                                 height=args.size[1],
-                                motion=motion, scene="boxes", noise=1.0, rates=rates)
+                                motion=motion, scene="boxes", noise=1.0, rates=rates,
+                                supersample=args.supersample)
             rows.append((f"synthetic {label} s{seed}", seq.camera,
                          [seq[i] for i in range(len(seq))], seq.ground_truth))
 

@@ -39,11 +39,13 @@ from mambavo.final_ba import inputs_to_arrays, read_inputs, refine_poses, refine
 
 
 def capture(seed: int, width: int, height: int, motion: str, frames: int,
-            rates: Optional[Sequence[float]] = None) -> Dict[str, np.ndarray]:
+            rates: Optional[Sequence[float]] = None,
+            supersample: int = 1) -> Dict[str, np.ndarray]:
     """The final BA's inputs of one ``anchored_ba`` run, as arrays (``rates``: the
-    generator's (translation m/s, yaw rad/s, pitch/roll rad) instead of the motion's)."""
+    generator's (translation m/s, yaw rad/s, pitch/roll rad) instead of the motion's;
+    ``supersample``: the generator's rays per pixel side)."""
     seq = make_sequence(seed, frames, width=width, height=height, motion=motion,
-                        scene="boxes", noise=1.0, rates=rates)
+                        scene="boxes", noise=1.0, rates=rates, supersample=supersample)
     seen: List[Dict[str, np.ndarray]] = []
     real = odometry_module.refine_poses
 
@@ -97,6 +99,8 @@ def main() -> None:
     c.add_argument("--rates", type=float, nargs=3, default=None,
                    metavar=("M_PER_S", "YAW_RAD_PER_S", "PITCH_ROLL_RAD"),
                    help="the generator's rates (e.g. 0.21 0.73 0.3: TUM fr1/360's)")
+    c.add_argument("--supersample", type=int, default=1, metavar="S",
+                   help="render S x S rays per pixel, averaged (the generator's option)")
     c.add_argument("--out", required=True)
     s = sub.add_parser("solve")
     s.add_argument("path")
@@ -105,7 +109,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.cmd == "capture":
         arrays = capture(args.seed, args.width, args.height, args.motion, args.frames,
-                         args.rates)
+                         args.rates, args.supersample)
         np.savez_compressed(args.out, **arrays)
         print(f"{args.out}: {len(arrays['frame_index'])} frames, {len(arrays['ids'])} "
               f"observations; the run's ATE {100 * float(arrays['run_ate']):.2f} % of the path")

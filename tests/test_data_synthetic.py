@@ -320,3 +320,53 @@ def test_photo_textures_from_matplotlib_samples():
         assert np.abs(tex[0] - tex[-1]).mean() <= np.abs(np.diff(tex, axis=0)).mean() * 3 + 1e-9
     seq = make_sequence(1, 2, width=80, height=60, photo_textures=True, texture_size=64)
     assert len(seq.scene._atlas.x0) > 8 and seq[1].image.std() > 5
+
+
+def test_supersampling_averages_the_pixel_area_and_keeps_exact_depth():
+    """``supersample=s``: each pixel is the mean of the s x s sub-pixel rays of a render at
+    s times the resolution (a sensor integrates over the pixel), the depth the exact one at
+    the pixel centre; bad values raise."""
+    base = make_sequence(seed=5, num_frames=3, motion="rotation", scene="boxes", **SMALL)
+    ss = SyntheticSequence(base.scene, base.camera, base.matrices, base.timestamps,
+                           supersample=2)
+    image, depth = ss.render(1, effects=False)
+    plain, plain_depth = base.render(1, effects=False)
+    assert np.array_equal(depth, plain_depth)
+    cam = base.camera
+    fine = Camera((2 * cam.fx, 2 * cam.fy, 2 * cam.cx + 0.5, 2 * cam.cy + 0.5),
+                  2 * cam.width, 2 * cam.height)
+    hi, _ = base.scene.render(fine, base.matrices[1])
+    mean = hi.astype(np.float64).reshape(cam.height, 2, cam.width, 2, 3).mean(axis=(1, 3))
+    assert np.abs(image - mean).max() <= 0.5 + 1e-9       # the mean, rounded to uint8
+    assert np.abs(image.astype(int) - plain).mean() > 1.0  # point sampling aliases
+    assert make_sequence(seed=5, num_frames=3, motion="rotation", scene="boxes",
+                         supersample=2, **SMALL).render(1, effects=False)[0].tobytes() \
+        == image.tobytes()
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="supersample"):
+            SyntheticSequence(base.scene, cam, base.matrices, base.timestamps,
+                              supersample=bad)
+        with pytest.raises(ValueError, match="supersample"):
+            base.scene.render(cam, base.matrices[0], supersample=bad)
+
+
+def test_supersampling_removes_the_aliasing_that_biases_lucas_kanade():
+    """Against the exact correspondences, one-frame pyramidal Lucas-Kanade on 2 x 2
+    supersampled frames errs clearly less than on point-sampled ones (measured at
+    320x240 on the 2.2 rad/s turn: median 0.16 -> 0.09 px, session 22)."""
+    errors = {}
+    for s in (1, 2):
+        seq = make_sequence(seed=2, num_frames=8, width=320, height=240, motion="rotation",
+                            scene="boxes", noise=1.0, supersample=s)
+        grey = [cv2.cvtColor(seq.render(k)[0], cv2.COLOR_RGB2GRAY) for k in range(8)]
+        e = []
+        for k in range(0, 7, 2):
+            p = cv2.goodFeaturesToTrack(grey[k], 300, 0.001, 7).reshape(-1, 2)
+            corr = seq.correspondences(k, k + 1)
+            u, v = np.rint(p).astype(int).T
+            q, st, _ = cv2.calcOpticalFlowPyrLK(grey[k], grey[k + 1], p.reshape(-1, 1, 2),
+                                                None, winSize=(21, 21), maxLevel=3)
+            ok = (st.ravel() == 1) & corr.in_view[v, u] & ~corr.occluded[v, u]
+            e.append(np.linalg.norm(q.reshape(-1, 2) - corr.coords[v, u], axis=1)[ok])
+        errors[s] = float(np.median(np.concatenate(e)))
+    assert errors[2] < 0.75 * errors[1], errors

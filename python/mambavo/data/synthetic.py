@@ -498,14 +498,33 @@ class Scene:
         return y0, y1, x0, x1
 
     def render(self, camera: Camera, T_wc: np.ndarray, gain: float = 1.0,
-               rays: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+               rays: Optional[np.ndarray] = None, *, shade: bool = True,
+               supersample: int = 1) -> Tuple[Optional[np.ndarray], np.ndarray]:
         """Render ``(image, depth)``: H x W x 3 uint8 RGB and H x W float32 z-depth.
 
         ``camera`` must be a pinhole camera; ``gain`` scales the exposure; ``rays`` may
-        pass precomputed (3, H, W) float32 camera rays (``_camera_rays``).
+        pass precomputed (3, H, W) float32 camera rays (``_camera_rays``); ``shade=False``
+        skips the image (``None``: depth only). ``supersample`` = s > 1 casts s x s rays
+        per pixel and returns their mean colour, as a sensor integrates light over the
+        pixel's area: one ray per pixel point-samples the texture, which aliases where its
+        detail is finer than a pixel. The depth stays the exact one at the pixel centre.
         """
         if camera.is_distorted:
             raise ValueError("the synthetic renderer draws pinhole cameras only")
+        if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) \
+                or supersample < 1:
+            raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
+        if supersample > 1 and shade:
+            import cv2
+
+            s = int(supersample)
+            # Sub-pixel centres of pixel (u, v) sit at s u + (s - 1) / 2 + k, k = 0..s-1.
+            fine = Camera((camera.fx * s, camera.fy * s, camera.cx * s + (s - 1) / 2,
+                           camera.cy * s + (s - 1) / 2), camera.width * s, camera.height * s)
+            hi, _ = self.render(fine, T_wc, gain=gain)
+            image = cv2.resize(hi, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+            _, depth = self.render(camera, T_wc, rays=rays, shade=False)
+            return image, depth
         T = np.asarray(T_wc, dtype=np.float64)
         R, o = T[:3, :3], T[:3, 3]
         if rays is None:
@@ -527,6 +546,8 @@ class Scene:
             closer = tb < tv
             np.minimum(tv, tb, out=tv)
             fv += closer * (fb - fv)
+        if not shade:
+            return None, t
         image = self._shade(o, d, t, face, camera, gain)
         return image, t
 
@@ -752,18 +773,24 @@ class SyntheticSequence:
     :meth:`write_tum`. Frames are rendered on access.
 
     ``noise``: Gaussian noise std in grey levels; ``blur``: Gaussian blur sigma in
-    pixels; ``exposure``: amplitude of a smooth log-gain change over the sequence.
+    pixels; ``exposure``: amplitude of a smooth log-gain change over the sequence;
+    ``supersample``: s x s rays per pixel, averaged (:meth:`Scene.render`; 1: one ray
+    per pixel, the default, which aliases fine texture).
     """
 
     format = "synthetic"
 
     def __init__(self, scene: Scene, camera: Camera, matrices: np.ndarray,
                  timestamps: np.ndarray, *, seed: int = 0, noise: float = 0.0,
-                 blur: float = 0.0, exposure: float = 0.0):
+                 blur: float = 0.0, exposure: float = 0.0, supersample: int = 1):
         if camera.is_distorted:
             raise ValueError("synthetic sequences use pinhole cameras")
         if noise < 0 or blur < 0 or exposure < 0:
             raise ValueError("noise, blur and exposure must be >= 0")
+        if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) \
+                or supersample < 1:
+            raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
+        self.supersample = int(supersample)
         self.scene = scene
         self.camera = camera
         self.raw_camera = camera
@@ -840,7 +867,8 @@ class SyntheticSequence:
         """``(image, depth)`` of frame ``i``; ``effects=False`` skips noise, blur and
         exposure (the clean rendering)."""
         gain = float(self._gains[i]) if effects else 1.0
-        image, depth = self.scene.render(self.camera, self._m[i], gain=gain)
+        image, depth = self.scene.render(self.camera, self._m[i], gain=gain,
+                                         supersample=self.supersample)
         if effects and self.blur > 0:
             import cv2
 
@@ -939,11 +967,13 @@ def make_sequence(seed: int = 0, num_frames: int = 100, *, width: int = 320, hei
                   exposure: float = 0.0, num_boxes: Optional[int] = None,
                   photo_textures: bool = False, texture_size: int = 512,
                   margin: float = 0.4,
-                  rates: Optional[Tuple[float, float, float]] = None) -> SyntheticSequence:
+                  rates: Optional[Tuple[float, float, float]] = None,
+                  supersample: int = 1) -> SyntheticSequence:
     """A random scene (``scene``: a kind of :data:`SCENE_KINDS` or a :class:`Scene`) and a
     random trajectory through it, rendered by a pinhole camera with horizontal field of
     view ``hfov_deg`` and the principal point at the image centre. ``rates``: see
-    :func:`random_trajectory`."""
+    :func:`random_trajectory`; ``supersample``: rays per pixel side, averaged
+    (:meth:`Scene.render`)."""
     if isinstance(scene, Scene):
         sc = scene
     else:
@@ -955,4 +985,4 @@ def make_sequence(seed: int = 0, num_frames: int = 100, *, width: int = 320, hei
                           rates=rates)
     ts = np.round(np.arange(num_frames) / fps, 6)
     return SyntheticSequence(sc, camera, m, ts, seed=seed, noise=noise, blur=blur,
-                             exposure=exposure)
+                             exposure=exposure, supersample=supersample)
