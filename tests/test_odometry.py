@@ -353,6 +353,24 @@ def _relative_ate(seq, res):
     return ate(seq.ground_truth, res.trajectory, align="sim3").rmse / seq.ground_truth.path_length
 
 
+def test_a_clear_third_view_win_is_not_overruled_by_a_few_frame_batch_solve():
+    # Fast motion, 2x2 supersampled, 320x240 seed 3 (session 22): at frame 3 the planar
+    # candidates tie on the pair, the third-view test prefers the right one 5.7x, and the
+    # batch solve over frames 0-3 took the other (rotation 10.4 deg and translation
+    # direction 78 deg off; ATE 10.1 % of the path). Only a decision forced by the parallax
+    # is checked by the batch solve now: 0.02 deg, ATE 0.21 %.
+    seq = make_sequence(seed=3, num_frames=90, width=320, height=240, motion="fast",
+                        scene="boxes", noise=1.0, supersample=2)
+    odo = Odometry(camera=seq.camera)
+    for k in range(8):
+        f = seq[k]
+        odo.track(f.image, f.timestamp)
+    res = odo.finish()
+    assert res.stats["planar_disambiguations"] == 1
+    assert res.stats.get("multi_view_decisions", 0) == 0
+    assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 0.5
+
+
 def test_anchored_preset_at_fr360_rates_within_1_percent():
     # TUM fr1/360's rates (0.73 rad/s, 0.21 m/s); measured 0.49 % (default preset 2.04 %).
     seq, frames = _fr360(1)

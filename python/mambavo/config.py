@@ -209,14 +209,15 @@ class InitConfig:
     #: pair's ambiguity too (at 10, with one start only: 50-70 deg off on two of ten
     #: seeds; docs/odometry.md, known limitations, item 12).
     multi_view_frames: int = 20
-    #: The planar two-fold ambiguity is decided first by the batch solve over the frames
-    #: since the reference (as ``multi_view_frames``, from the third frame on): the
-    #: candidate whose translation direction is within this many degrees of the solve's
-    #: wins; where none is, the third-view test above decides (0: that test only). The
-    #: third-view test scores two frames; the solve fits all of them (synthetic
-    #: fr1/360-rate seeds 0-9: its direction 0.1-3 deg off the truth at every ambiguous
-    #: pair but one, 8 deg, where the candidates were 15-24 deg off; the third-view test
-    #: took a candidate 54 deg off on one seed).
+    #: When the third-view test above decides the planar two-fold ambiguity only because
+    #: the parallax forces it (``planar_decision_deg``, no clear win), the batch solve over
+    #: the frames since the reference (as ``multi_view_frames``) checks it: the candidate
+    #: whose translation direction is within this many degrees of the solve's wins (0: the
+    #: third-view test only). On synthetic fr1/360-rate seeds 0-9 the solve's direction was
+    #: 0.1-3 deg off the truth at every ambiguous pair but one, 8 deg, where the candidates
+    #: were 15-24 deg off; the forced third-view test took a candidate 54 deg off on one
+    #: seed. A clear win (2x) is not checked: over a few frames the solve can be the one
+    #: that is wrong (session 22, docs/odometry.md, known limitations, item 12 (c)).
     multi_view_decision_deg: float = 15.0
     #: While waiting for parallax with the image moving more than ``top_up_flow_px`` per
     #: frame (the last pair's rotation-only fit, median), a frame that keeps fewer tracks

@@ -1008,14 +1008,20 @@ class Odometry:
             streak = last_streak + 1 if same else 1
             ref["planar_winner"] = (t_dir, streak)
             decide = streak >= ic.planar_decision_frames
-        if not np.isfinite(best) or not (second > 2.0 * best + 1e-3 or decide):
+        clear = second > 2.0 * best + 1e-3
+        if not np.isfinite(best) or not (clear or decide):
             return tv
-        # The third-view test scores two frames; the batch solve over all of them corrects
-        # its choice where it disagrees.
-        won = self._candidate_by_multi_view(ref, pend, obs, cands)
-        if won is not None and won != order[0]:
-            self._count("multi_view_decisions")
-            order = [won]
+        if not clear:
+            # A decision forced by the parallax: the batch solve over every frame since the
+            # reference checks it and wins where it disagrees. A clear win stands: with few
+            # frames the batch solve sees no more than the probes do, and it can be the one
+            # that is wrong (synthetic fast motion, 2x2 supersampled, 320x240 seed 3: at
+            # frame 3 the probes preferred the right motion 5.7x, the 4-frame solve took
+            # the other, 78 deg off, ATE 10.1 % of the path).
+            won = self._candidate_by_multi_view(ref, pend, obs, cands)
+            if won is not None and won != order[0]:
+                self._count("multi_view_decisions")
+                order = [won]
         T, X, valid = cands[order[0]]
         par = triangulate_linear(uv1, uv2, np.eye(4), T, self.K)[3]
         out = self._motion_outcome(T, X, valid, par)
