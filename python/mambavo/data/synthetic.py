@@ -511,9 +511,7 @@ class Scene:
         """
         if camera.is_distorted:
             raise ValueError("the synthetic renderer draws pinhole cameras only")
-        if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) \
-                or supersample < 1:
-            raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
+        _check_supersample(supersample)
         if supersample > 1 and shade:
             import cv2
 
@@ -605,6 +603,12 @@ class Scene:
         for b in self.boxes:
             out = np.minimum(out, b.distance(p))
         return out
+
+
+def _check_supersample(supersample) -> None:
+    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) \
+            or supersample < 1:
+        raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
 
 
 _RAY_CACHE: dict = {}
@@ -787,9 +791,7 @@ class SyntheticSequence:
             raise ValueError("synthetic sequences use pinhole cameras")
         if noise < 0 or blur < 0 or exposure < 0:
             raise ValueError("noise, blur and exposure must be >= 0")
-        if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) \
-                or supersample < 1:
-            raise ValueError(f"supersample must be an integer >= 1, got {supersample!r}")
+        _check_supersample(supersample)
         self.supersample = int(supersample)
         self.scene = scene
         self.camera = camera
