@@ -217,7 +217,7 @@ class InitConfig:
     #: 0.1-3 deg off the truth at every ambiguous pair but one, 8 deg, where the candidates
     #: were 15-24 deg off; the forced third-view test took a candidate 54 deg off on one
     #: seed. A clear win (2x) is not checked: over a few frames the solve can be the one
-    #: that is wrong (session 22, docs/odometry.md, known limitations, item 12 (c)).
+    #: that is wrong (session 22, docs/odometry.md, known limitations, item 13 (c)).
     multi_view_decision_deg: float = 15.0
     #: While waiting for parallax with the image moving more than ``top_up_flow_px`` per
     #: frame (the last pair's rotation-only fit, median), a frame that keeps fewer tracks
