@@ -90,6 +90,7 @@ def test_presets_and_overrides():
     dict(init__hint_flow_px=-1.0), dict(init__hint_flow_px=float("nan")),
     dict(init__multi_view_frames=-1), dict(init__multi_view_frames=2.5),
     dict(init__multi_view_decision_deg=-1.0), dict(init__multi_view_decision_deg=float("nan")),
+    dict(init__multi_view_steady_frames=0), dict(init__multi_view_steady_frames=1.5),
     dict(frontend__anchor_rotation=1),
 ])
 def test_config_rejects_bad_values(kwargs):
@@ -559,6 +560,47 @@ def test_multi_view_bootstrap_initialises_where_every_pair_stays_ambiguous():
     gt = seq.ground_truth[np.arange(len(frames))]
     rel = ate(gt, res.trajectory, align="sim3").rmse / gt.path_length
     assert rel <= 0.03, f"ATE {100 * rel:.2f} % of the path"
+
+
+def test_multi_view_bootstrap_does_not_wait_for_twice_the_parallax():
+    # Slow motion, 2x2 supersampled, 640x480 seed 1 (session 22): a wall fills the view and
+    # the pair stays ambiguous at 1.0-1.6 deg of parallax for the reference's 40 frames.
+    # The batch solve used to wait for 2x init.min_parallax_deg like the third-view test,
+    # so the default preset placed no frame. Once the pair has stayed ambiguous at 1x for
+    # init.multi_view_steady_frames frames in a row it initialises at frame 21 (rotation
+    # 0.16 deg off; session 23 measured ATE 0.50 % over the 90 frames).
+    seq = make_sequence(seed=1, num_frames=90, width=640, height=480, motion="slow",
+                        scene="boxes", noise=1.0, supersample=2)
+    frames = [seq[i] for i in range(24)]
+    _, results, res = _run(seq, frames)
+    _assert_finite_results(results)
+    assert res.stats["multi_view_bootstraps"] == 1
+    boot = res.stats["bootstraps"][0]
+    assert boot["frame"] <= 22
+    assert _bootstrap_rotation_error_deg(seq, boot) < 0.2
+    assert res.placed.all()
+
+
+def test_multi_view_bootstrap_below_twice_the_parallax_waits_for_a_steady_pair():
+    # fr1/360's rates, 2x2 supersampled, 640x480 seed 5: while turning, the pair's parallax
+    # jumps between 0.3 and 1.2 deg from frame to frame. A batch solve taken at the first
+    # frame past 1 deg (frame 24, init.multi_view_steady_frames = 1) starts the map with a
+    # translation direction 9 deg off (rotation 0.39 deg; session 23 measured ATE 2.31 %);
+    # waiting for a steady pair keeps the bootstrap that the two-view solver makes at
+    # frame 46 from a later reference (3.5 deg, 0.12 deg; 0.83 %).
+    seq = make_sequence(seed=5, num_frames=90, width=640, height=480, motion="rotation",
+                        scene="boxes", noise=1.0, rates=(0.21, 0.73, 0.3), supersample=2)
+    frames = [seq[i] for i in range(48)]
+    _, _, peak = _run(seq, frames, init__multi_view_steady_frames=1)
+    assert peak.stats["multi_view_bootstraps"] == 1
+    assert peak.stats["bootstraps"][0]["frame"] < 30
+    assert _bootstrap_rotation_error_deg(seq, peak.stats["bootstraps"][0]) > 0.3
+    _, results, res = _run(seq, frames)
+    _assert_finite_results(results)
+    assert res.stats.get("multi_view_bootstraps", 0) == 0
+    assert res.stats["bootstraps"][0]["frame"] > 40
+    assert _bootstrap_rotation_error_deg(seq, res.stats["bootstraps"][0]) < 0.2
+    assert res.placed.all()
 
 
 @pytest.mark.xfail(reason="rotation-heavy synthetic motion (2.2 rad/s yaw, 0.12 m/s): the "

@@ -209,6 +209,14 @@ class InitConfig:
     #: pair's ambiguity too (at 10, with one start only: 50-70 deg off on two of ten
     #: seeds; docs/odometry.md, known limitations, item 12).
     multi_view_frames: int = 20
+    #: Below twice ``min_parallax_deg`` (where the third-view test does not run yet) the
+    #: batch solve above runs only once the pair has stayed ambiguous at or above
+    #: ``min_parallax_deg`` for this many frames in a row: slow motion facing a wall keeps
+    #: the pair at 1-1.6 deg for the reference's whole life (supersampled slow seed 1: no
+    #: frame placed), while on turns the pair's parallax jumps by 2-3x from frame to frame
+    #: and a solve taken at one of its peaks is worse than waiting (session 23,
+    #: docs/odometry.md, known limitations, item 13 (c)).
+    multi_view_steady_frames: int = 3
     #: When the third-view test above decides the planar two-fold ambiguity only because
     #: the parallax forces it (``planar_decision_deg``, no clear win), the batch solve over
     #: the frames since the reference (as ``multi_view_frames``) checks it: the candidate
@@ -241,8 +249,9 @@ class InitConfig:
         _integers(self, "rotation_refusals", "planar_decision_frames", "consistency_refusals")
         _positive(self, "planar_decision_frames")
         _non_negative(self, "hint_flow_px")
-        _integers(self, "multi_view_frames")
+        _integers(self, "multi_view_frames", "multi_view_steady_frames")
         _non_negative(self, "multi_view_frames", "multi_view_decision_deg")
+        _positive(self, "multi_view_steady_frames")
 
 
 @dataclass

@@ -908,11 +908,20 @@ class Odometry:
                 tv = replace(tv, ok=False)
         if ic.consistency_deg > 0:
             tv = self._check_consistency(ref, tv)
+        steady = ref.get("steady_ambiguous", 0) + 1 \
+            if tv.ambiguous and tv.parallax_deg >= ic.min_parallax_deg else 0
+        ref["steady_ambiguous"] = steady
         if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)
             if not tv.ok and 0 < ic.multi_view_frames <= age + 1:
                 tv = self._multi_view(ref, obs, j, common, tv)
+        elif not tv.ok and steady >= ic.multi_view_steady_frames and \
+                0 < ic.multi_view_frames <= age + 1:
+            # Between 1x and 2x the parallax threshold: slow motion facing a wall can keep
+            # the pair here for as long as the reference lives. A steady pair, not one
+            # frame's peak, lets the batch solve decide.
+            tv = self._multi_view(ref, obs, j, common, tv)
         if not tv.ok:
             keep = np.ones(len(obs), bool)
             if tv.status == "success" and tv.inliers.any():
