@@ -327,7 +327,9 @@ def test_finish_refines_the_trajectory_and_leaves_the_tracked_poses_alone():
     plain, refined = results["anchored"], results["anchored_ba"]
     assert "final_ba" not in plain.stats
     info = refined.stats["final_ba"]
-    assert info["status"] in ("converged", "max_iterations"), info
+    # Either start may win (session 23's bootstrap change made it the global start here).
+    assert info["status"] in ("converged", "max_iterations", "converged (global start)",
+                              "max_iterations (global start)"), info
     assert info["frames"] >= 80 and info["left_out"] > 0
     m = refined.trajectory.matrices
     assert np.all(np.isfinite(m)) and not np.allclose(m, plain.trajectory.matrices)
