@@ -36,6 +36,7 @@
 mod essential;
 mod five_point;
 mod homography;
+mod sampling;
 mod triangulation;
 
 pub use essential::{decompose_essential, Motion};
@@ -48,7 +49,7 @@ use crate::error::{Error, Result};
 use crate::lie::{SE3, SO3};
 use crate::pnp::ransac::{chance_inliers, image_area};
 use crate::pnp::{check_camera, check_finite, check_options, Status};
-use essential::RansacSettings;
+use sampling::RansacSettings;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Correspondences in normalised coordinates `[x, y, 1]`, with the focal lengths that turn
@@ -598,9 +599,12 @@ mod tests {
             for batch in [3, 128] {
                 assert_eq!(fits(batch), serial, "seed {seed}, batch {batch}");
             }
-            let serial = &serial.1;
             if outliers >= 0.6 {
-                assert!(serial.2 > 100, "seed {seed}: {} samples: too easy to test", serial.2);
+                let (essential_samples, homography_samples) = (serial.0 .2, serial.1 .2);
+                assert!(
+                    essential_samples > 100 && homography_samples > 100,
+                    "seed {seed}: {essential_samples} / {homography_samples} samples: too easy to test"
+                );
             }
         }
     }

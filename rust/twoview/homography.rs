@@ -4,6 +4,7 @@
 //! (up to eight) motions (Faugeras & Lustman 1988).
 
 use super::essential::Motion;
+use super::sampling::{sample_loop, RansacSettings, MAX_BATCH};
 use super::five_point::null_space;
 use super::Views;
 use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector2, Vector3};
@@ -173,16 +174,16 @@ fn hypothesis(v: &Views, idx: &[usize; 4], th2: f64, bound: f64) -> Hypothesis {
     Hypothesis { cost: c, optimised: Some((model, model_cost)) }
 }
 
-pub fn ransac(v: &Views, s: &super::essential::RansacSettings) -> HomographyFit {
-    ransac_batched(v, s, super::essential::MAX_BATCH)
+pub fn ransac(v: &Views, s: &RansacSettings) -> HomographyFit {
+    ransac_batched(v, s, MAX_BATCH)
 }
 
-/// Four-point LO-RANSAC over `essential::sample_loop` (`max_batch` samples scored ahead;
+/// Four-point LO-RANSAC over `sampling::sample_loop` (`max_batch` samples scored ahead;
 /// the result does not depend on it).
-pub(super) fn ransac_batched(v: &Views, s: &super::essential::RansacSettings, max_batch: usize) -> HomographyFit {
+pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) -> HomographyFit {
     let n = v.len();
     let mut best: Option<Matrix3<f64>> = None;
-    let iterations = super::essential::sample_loop::<4, Hypothesis>(
+    let iterations = sample_loop::<4, Hypothesis>(
         n,
         s,
         max_batch,
