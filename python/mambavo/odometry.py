@@ -911,16 +911,15 @@ class Odometry:
         steady = ref.get("steady_ambiguous", 0) + 1 \
             if tv.ambiguous and tv.parallax_deg >= ic.min_parallax_deg else 0
         ref["steady_ambiguous"] = steady
-        if not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg:
+        wide = not tv.ok and tv.ambiguous and tv.parallax_deg >= 2 * ic.min_parallax_deg
+        if wide:
             # The planar two-fold ambiguity (a wall in view): a third view decides.
             tv = self._disambiguate(ref, obs, j, common, tv)
-            if not tv.ok and 0 < ic.multi_view_frames <= age + 1:
-                tv = self._multi_view(ref, obs, j, common, tv)
-        elif not tv.ok and steady >= ic.multi_view_steady_frames and \
+        # Where it cannot, the batch solve over the frames since the reference does; below
+        # 2x the parallax threshold only for a steady pair (slow motion facing a wall can
+        # stay there for the reference's whole life; one frame's peak is no evidence).
+        if not tv.ok and (wide or steady >= ic.multi_view_steady_frames) and \
                 0 < ic.multi_view_frames <= age + 1:
-            # Between 1x and 2x the parallax threshold: slow motion facing a wall can keep
-            # the pair here for as long as the reference lives. A steady pair, not one
-            # frame's peak, lets the batch solve decide.
             tv = self._multi_view(ref, obs, j, common, tv)
         if not tv.ok:
             keep = np.ones(len(obs), bool)
