@@ -12,6 +12,7 @@
 //! quantisation of the warped template.
 
 use crate::error::{Error, Result};
+use crate::simd::with_avx2_twin;
 use rayon::prelude::*;
 
 /// A borrowed 8-bit grey image, row-major.
@@ -172,6 +173,7 @@ pub enum PatchWarp {
 /// itself, the current one at every iteration (the statistics then always cover the same
 /// part of the scene as the template's); the update uses running sums, so the
 /// normalisation costs one pass.
+#[inline(always)]
 fn refine_one(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &PatchWarp, guess: [f64; 2], p: &RefineParams, sc: &mut Scratch) -> Option<Refined> {
     let hw = (p.win / 2) as isize;
     let e = hw + 1; // one more pixel around the window for the gradients
@@ -363,6 +365,16 @@ fn check_tracks(num_anchors: usize, anchor_of: &[usize], n: usize, other: &[(&st
     Ok(())
 }
 
+with_avx2_twin! {
+/// `refine_one` into `out` (the form the twin macro takes): the per-track loops compiled
+/// for AVX2 where the CPU has it, with results bit for bit those of the baseline build.
+#[allow(clippy::too_many_arguments)]
+fn refine_one_into<>(anchor: &GrayImage, current: &GrayImage, a: [f64; 2], warp: &PatchWarp, guess: [f64; 2], p: &RefineParams, sc: &mut Scratch, out: &mut Option<Refined>) {
+    *out = refine_one(anchor, current, a, warp, guess, p, sc);
+}
+twin refine_one_avx2, dispatch refine_one_dispatch;
+}
+
 /// The per-track refinement of validated rows (the homographies of `warps` finite),
 /// parallel over tracks.
 fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], anchor_uv: &[[f64; 2]], warps: &[PatchWarp], guess: &[[f64; 2]], params: &RefineParams) -> Vec<Option<Refined>> {
@@ -372,11 +384,11 @@ fn refine_rows(anchors: &[GrayImage], current: &GrayImage, anchor_of: &[usize], 
             // The homographies are checked once per anchor image, by the caller.
             let (PatchWarp::Linear(m) | PatchWarp::Projective { lin: m, .. }) = &warps[i];
             let finite = anchor_uv[i].iter().chain(m).chain(&guess[i]).all(|v| v.is_finite());
+            let mut out = None;
             if finite {
-                refine_one(&anchors[anchor_of[i]], current, anchor_uv[i], &warps[i], guess[i], params, scratch)
-            } else {
-                None
+                refine_one_dispatch(&anchors[anchor_of[i]], current, anchor_uv[i], &warps[i], guess[i], params, scratch, &mut out);
             }
+            out
         })
         .collect()
 }
@@ -624,6 +636,36 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn the_avx2_twin_gives_the_baseline_builds_tracks_bit_for_bit() {
+        // Both warps, tracks inside and at the border (the border path samples `at`), a
+        // guess that converges and one that leaves the search range.
+        let (w, h) = (160, 120);
+        let lin = [1.04, 0.03, -0.02, 0.98];
+        let a = texture(w, h, [0.0, 0.0], [1.0, 0.0, 0.0, 1.0], 1.0, 0.0);
+        let b = texture(w, h, [2.2, -1.4], lin, 0.8, 12.0);
+        let (ia, ib) = (GrayImage::new(&a, w, h, "anchor").unwrap(), GrayImage::new(&b, w, h, "current").unwrap());
+        let pts: Vec<[f64; 2]> = (0..60).map(|i| [2.0 + (i as f64 * 37.3) % 156.0, 2.0 + (i as f64 * 23.9) % 116.0]).collect();
+        let guess: Vec<[f64; 2]> = pts.iter().enumerate().map(|(i, p)| [p[0] + 2.9, p[1] - 1.1 + if i == 7 { 9.0 } else { 0.0 }]).collect();
+        let anchor_of = vec![0usize; pts.len()];
+        let hinv = yaw_homography(150.0, [80.0, 60.0], -0.05);
+        let run = |baseline, homographies: Option<&[[f64; 9]]>| {
+            crate::simd::set_baseline_only(baseline);
+            let out = refine_tracks(std::slice::from_ref(&ia), &ib, &anchor_of, &pts, &guess, 8, homographies, &RefineParams::default());
+            crate::simd::set_baseline_only(false);
+            out.unwrap()
+        };
+        for homographies in [None, Some(&[hinv][..])] {
+            let (twin, baseline) = (run(false, homographies), run(true, homographies));
+            assert!(twin.iter().filter(|t| t.is_some()).count() > 30);
+            assert!(twin.iter().any(|t| t.is_none()));
+            for (t, b) in twin.iter().zip(&baseline) {
+                let bits = |r: &Option<Refined>| r.map(|r| (r.uv[0].to_bits(), r.uv[1].to_bits(), r.zncc.to_bits(), r.residual.to_bits()));
+                assert_eq!(bits(t), bits(b));
+            }
+        }
     }
 
     #[test]
