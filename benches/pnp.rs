@@ -99,7 +99,9 @@ fn bench_pnp_ransac(c: &mut Criterion) {
 fn bench_relative_pose(c: &mut Criterion) {
     let mut group = c.benchmark_group("relative_pose");
     group.sample_size(20);
-    for (n, outliers) in [(200, 0.3), (200, 0.5)] {
+    // The last: the learned front end's bootstrap pairs (15-20 % inliers), where both
+    // RANSACs run to their 10,000-sample limit.
+    for (n, outliers) in [(200, 0.3), (200, 0.5), (1000, 0.82)] {
         let mut rng = Rng(13);
         let (p1, p2) = two_view(&mut rng, n, outliers);
         let opts = TwoViewOptions { threshold_px: 2.0, ..Default::default() };
