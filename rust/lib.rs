@@ -13,6 +13,7 @@ pub mod lie;
 pub mod pnp;
 pub mod posegraph;
 pub mod rng;
+pub mod sampling;
 pub mod simd;
 pub mod twoview;
 

@@ -1,36 +1,15 @@
-//! The LO-RANSAC loop of [`super::pnp_ransac`] and the pieces the two-view solvers share:
-//! the seeded sampler, the adaptive iteration count and the chance-consensus bound.
+//! The LO-RANSAC loop of [`super::pnp_ransac`] (over [`crate::sampling::sample_loop`]) and
+//! the pieces the two-view solvers share: the chance-consensus bound, the image area and
+//! the line-spread degeneracy test.
 
 use super::p3p::{p3p, Candidate};
 use super::refine::{Correspondences, Loss};
 use super::{PnpOptions, PnpResult, Status};
 use crate::camera::Pinhole;
 use crate::lie::{SE3, SO3};
-use crate::rng::SplitMix64;
+pub use crate::sampling::{required_iterations, sampler};
+use crate::sampling::{sample_loop, SampleBudget};
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
-
-/// The sampler of a RANSAC loop with seed `seed` (SplitMix64 with a salted state).
-pub fn sampler(seed: u64) -> SplitMix64 {
-    SplitMix64::new(seed ^ 0x6A09_E667_F3BC_C908)
-}
-
-/// Samples needed to draw one all-inlier sample of size `s` with probability `confidence`
-/// when a fraction `w` of the data are inliers.
-pub fn required_iterations(w: f64, s: i32, confidence: f64, max_iterations: usize) -> usize {
-    if w >= 1.0 {
-        return 1;
-    }
-    let p_good = w.powi(s);
-    if p_good <= 0.0 {
-        return max_iterations;
-    }
-    let k = (1.0 - confidence).ln() / (-p_good).ln_1p();
-    if k.is_finite() && k < max_iterations as f64 {
-        (k.ceil() as usize).max(1)
-    } else {
-        max_iterations
-    }
-}
 
 /// The inlier count a model must reach to be told apart from chance: with `n`
 /// correspondences that are all outliers, each one is an inlier of a wrong model with
@@ -119,11 +98,60 @@ const FINAL_ITERATIONS: usize = 20;
 /// Rounds of (refine on the inliers, re-select the inliers) at the end.
 const FINAL_ROUNDS: usize = 3;
 
-pub(super) fn solve(
+/// One sample's pose candidates scored ahead of the serial pass of [`solve_batched`]: the
+/// MSAC cost (∞ above the bound it was scored with) and, under the bound, the locally
+/// optimised pose and its cost.
+struct Hypothesis {
+    cost: f64,
+    optimised: Option<(SE3, f64)>,
+}
+
+/// The P3P candidates of one sample, scored against `bound` (local optimisation on those
+/// under it). Pure in its arguments, so samples can be scored in any order or in parallel.
+fn hypotheses(
+    data: &Correspondences,
+    bearings: &[Vector3<f64>],
+    points3d: &[Vector3<f64>],
+    s: &[usize; 3],
+    th2: f64,
+    bound: f64,
+) -> Vec<Hypothesis> {
+    let mut candidates: Vec<Candidate> = Vec::with_capacity(4);
+    p3p(&[bearings[s[0]], bearings[s[1]], bearings[s[2]]], &[points3d[s[0]], points3d[s[1]], points3d[s[2]]], &mut candidates);
+    candidates
+        .iter()
+        .map(|c| {
+            let cost = msac(data, &c.0, &c.1, th2, bound);
+            if cost >= bound {
+                return Hypothesis { cost, optimised: None };
+            }
+            // Local optimisation with the truncated loss.
+            let model = to_se3(c);
+            let lo = data.refine(&model, Loss::Truncated(th2), LO_ITERATIONS);
+            let lo_cost = data.cost(&lo, Loss::Truncated(th2));
+            let optimised = if lo_cost < cost { (lo, lo_cost) } else { (model, cost) };
+            Hypothesis { cost, optimised: Some(optimised) }
+        })
+        .collect()
+}
+
+/// One sample at a time: the tracker's PnP problems (a few hundred points, mostly
+/// inliers) end after a handful of samples, where a batch scored ahead would optimise
+/// samples the serial loop never draws (measured: 0.2 ms a call serially, 0.5–4 ms with
+/// batches of up to [`crate::sampling::MAX_BATCH`]).
+const PNP_BATCH: usize = 1;
+
+pub(super) fn solve(points3d: &[Vector3<f64>], pixels: &[Vector2<f64>], camera: &Pinhole, opts: &PnpOptions) -> PnpResult {
+    solve_batched(points3d, pixels, camera, opts, PNP_BATCH)
+}
+
+/// PnP LO-RANSAC with `max_batch` samples scored ahead (the result does not depend on it).
+pub(super) fn solve_batched(
     points3d: &[Vector3<f64>],
     pixels: &[Vector2<f64>],
     camera: &Pinhole,
     opts: &PnpOptions,
+    max_batch: usize,
 ) -> PnpResult {
     let n = points3d.len();
     let failure = |status: Status, iterations: usize, score: f64| PnpResult {
@@ -156,41 +184,32 @@ pub(super) fn solve(
     let bearings: Vec<Vector3<f64>> =
         data.normalized.iter().map(|q| Vector3::new(q[0], q[1], 1.0)).collect();
 
-    let mut rng = sampler(opts.seed);
-    let mut candidates: Vec<Candidate> = Vec::with_capacity(4);
     let mut best: Option<SE3> = None;
-    let mut best_cost = f64::INFINITY;
-    let mut needed = opts.max_iterations;
-    let mut iterations = 0;
-    while iterations < opts.max_iterations
-        && (iterations < opts.min_iterations || iterations < needed)
-    {
-        iterations += 1;
-        let s = rng.sample::<3>(n);
-        p3p(
-            &[bearings[s[0]], bearings[s[1]], bearings[s[2]]],
-            &[points3d[s[0]], points3d[s[1]], points3d[s[2]]],
-            &mut candidates,
-        );
-        for c in &candidates {
-            let cost = msac(&data, &c.0, &c.1, th2, best_cost);
-            if cost >= best_cost {
-                continue;
+    let budget = SampleBudget {
+        confidence: opts.confidence,
+        min_iterations: opts.min_iterations,
+        max_iterations: opts.max_iterations,
+        seed: opts.seed,
+    };
+    let iterations = sample_loop::<3, Vec<Hypothesis>>(
+        n,
+        &budget,
+        max_batch,
+        |idx, bound| hypotheses(&data, &bearings, points3d, idx, th2, bound),
+        |sample, best_cost| {
+            let mut kept = None;
+            for h in sample {
+                if h.cost >= *best_cost {
+                    continue;
+                }
+                let Some((model, model_cost)) = h.optimised else { continue };
+                *best_cost = model_cost;
+                best = Some(model);
+                kept = Some(inlier_mask(&data, &model, th2).iter().filter(|m| **m).count());
             }
-            let mut model = to_se3(c);
-            best_cost = cost;
-            // Local optimisation with the truncated loss.
-            let lo = data.refine(&model, Loss::Truncated(th2), LO_ITERATIONS);
-            let lo_cost = data.cost(&lo, Loss::Truncated(th2));
-            if lo_cost < best_cost {
-                model = lo;
-                best_cost = lo_cost;
-            }
-            best = Some(model);
-            let inliers = inlier_mask(&data, &model, th2).iter().filter(|m| **m).count();
-            needed = required_iterations(inliers as f64 / n as f64, 3, opts.confidence, opts.max_iterations);
-        }
-    }
+            kept
+        },
+    );
 
     let Some(mut pose) = best else {
         // No sample gave a pose: collinear world points, or data that is all outliers.
@@ -234,12 +253,40 @@ pub(super) fn solve(
 mod tests {
     use super::*;
 
+    /// Scoring samples ahead in parallel batches must not change what PnP-RANSAC finds:
+    /// the same pose bit for bit, the same inliers, score and number of samples as the
+    /// one-sample-at-a-time loop, at any outlier rate.
     #[test]
-    fn iteration_count_matches_the_formula() {
-        // 50 % inliers, samples of 3, 99 %: log(0.01)/log(0.875) = 34.5.
-        assert_eq!(required_iterations(0.5, 3, 0.99, 10_000), 35);
-        assert_eq!(required_iterations(0.0, 3, 0.99, 123), 123);
-        assert_eq!(required_iterations(1.0, 3, 0.99, 123), 1);
+    fn batched_pnp_equals_the_serial_loop() {
+        let camera = Pinhole { fx: 500.0, fy: 500.0, cx: 320.0, cy: 240.0 };
+        let truth = SE3 { rot: SO3::exp(&Vector3::new(0.1, -0.2, 0.05)), t: Vector3::new(0.3, -0.1, 0.5) };
+        for (seed, outliers) in [(1u64, 0.0), (2, 0.3), (3, 0.6), (4, 0.8)] {
+            let mut rng = crate::rng::SplitMix64::new(seed);
+            let mut u = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+            let n = 200;
+            let (mut pts, mut pix) = (Vec::new(), Vec::new());
+            for i in 0..n {
+                let pc = Vector3::new(4.0 * u() - 2.0, 3.0 * u() - 1.5, 3.0 + 5.0 * u());
+                let pw = truth.inverse().act(&pc);
+                let mut q = Vector2::new(camera.fx * pc.x / pc.z + camera.cx, camera.fy * pc.y / pc.z + camera.cy);
+                q += Vector2::new(u() - 0.5, u() - 0.5);
+                if (i as f64) < outliers * n as f64 {
+                    q = Vector2::new(640.0 * u(), 480.0 * u());
+                }
+                pts.push(pw);
+                pix.push(q);
+            }
+            let opts = PnpOptions { threshold_px: 2.0, seed, ..Default::default() };
+            let fit = |batch: usize| {
+                let r = solve_batched(&pts, &pix, &camera, &opts, batch);
+                (r.status, r.pose_cw, r.inliers, r.iterations, r.score.to_bits())
+            };
+            let serial = fit(1);
+            assert_eq!(serial.0, Status::Success, "seed {seed}");
+            for batch in [3, 128] {
+                assert_eq!(fit(batch), serial, "seed {seed}, batch {batch}");
+            }
+        }
     }
 
     #[test]

@@ -7,7 +7,8 @@
 use super::five_point::five_point;
 use super::Views;
 use crate::lie::{hat, SO3};
-use super::sampling::{sample_loop, RansacSettings, MAX_BATCH};
+use super::sampling::RansacSettings;
+use crate::sampling::{sample_loop, MAX_BATCH};
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 /// A relative pose `x₂ = R x₁ + t` with |t| = 1.
@@ -307,7 +308,7 @@ pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) ->
     let mut best: Option<Motion> = None;
     let iterations = sample_loop::<5, Vec<Hypothesis>>(
         n,
-        s,
+        &s.budget(),
         max_batch,
         |idx, best_cost| hypotheses(v, idx, s.th2, best_cost * LO_WINDOW),
         |sample, best_cost| {

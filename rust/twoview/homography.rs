@@ -4,7 +4,8 @@
 //! (up to eight) motions (Faugeras & Lustman 1988).
 
 use super::essential::Motion;
-use super::sampling::{sample_loop, RansacSettings, MAX_BATCH};
+use super::sampling::RansacSettings;
+use crate::sampling::{sample_loop, MAX_BATCH};
 use super::five_point::null_space;
 use super::Views;
 use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector2, Vector3};
@@ -178,14 +179,14 @@ pub fn ransac(v: &Views, s: &RansacSettings) -> HomographyFit {
     ransac_batched(v, s, MAX_BATCH)
 }
 
-/// Four-point LO-RANSAC over `sampling::sample_loop` (`max_batch` samples scored ahead;
+/// Four-point LO-RANSAC over `crate::sampling::sample_loop` (`max_batch` samples scored ahead;
 /// the result does not depend on it).
 pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) -> HomographyFit {
     let n = v.len();
     let mut best: Option<Matrix3<f64>> = None;
     let iterations = sample_loop::<4, Hypothesis>(
         n,
-        s,
+        &s.budget(),
         max_batch,
         |idx, best_cost| hypothesis(v, idx, s.th2, best_cost),
         |h, best_cost| {
