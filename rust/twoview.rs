@@ -36,7 +36,6 @@
 mod essential;
 mod five_point;
 mod homography;
-mod sampling;
 mod triangulation;
 
 pub use essential::{decompose_essential, Motion};
@@ -49,7 +48,7 @@ use crate::error::{Error, Result};
 use crate::lie::{SE3, SO3};
 use crate::pnp::ransac::{chance_inliers, image_area};
 use crate::pnp::{check_camera, check_finite, check_options, Status};
-use sampling::RansacSettings;
+use crate::sampling::SampleBudget;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 /// Correspondences in normalised coordinates `[x, y, 1]`, with the focal lengths that turn
@@ -78,6 +77,16 @@ impl Views {
     pub fn len(&self) -> usize {
         self.x1.len()
     }
+}
+
+/// Settings of one LO-RANSAC run (either model): its inlier threshold, the final
+/// refinement's Cauchy scale and whether it runs, and the sample loop's budget.
+pub(crate) struct RansacSettings {
+    pub th2: f64,
+    /// Scale² of the Cauchy loss of the final refinement.
+    pub cauchy2: f64,
+    pub refine: bool,
+    pub budget: SampleBudget,
 }
 
 /// Which model gave the relative pose.
@@ -342,18 +351,20 @@ pub fn relative_pose(
     let settings = |th2: f64, seed: u64| RansacSettings {
         th2,
         cauchy2: CAUCHY_SCALE * CAUCHY_SCALE * th2,
-        confidence: opts.confidence,
-        min_iterations: opts.min_iterations,
-        max_iterations: opts.max_iterations,
-        seed,
         refine: opts.refine,
+        budget: SampleBudget {
+            confidence: opts.confidence,
+            min_iterations: opts.min_iterations,
+            max_iterations: opts.max_iterations,
+            seed,
+        },
     };
     let ef = essential::ransac(&v, &settings(th2, opts.seed));
     // The homography only has to be found when it explains the data, which makes its
     // RANSAC stop early; otherwise it gets as many samples as the essential matrix took.
     let mut h_settings = settings(th2_h, opts.seed ^ 0x5DEE_CE66_D1CE_4E5B);
-    h_settings.max_iterations = opts.max_iterations.min(ef.iterations.max(H_MIN_BUDGET));
-    h_settings.min_iterations = opts.min_iterations.min(h_settings.max_iterations);
+    h_settings.budget.max_iterations = opts.max_iterations.min(ef.iterations.max(H_MIN_BUDGET));
+    h_settings.budget.min_iterations = opts.min_iterations.min(h_settings.budget.max_iterations);
     let hf = homography::ransac(&v, &h_settings);
     result.iterations = ef.iterations + hf.iterations;
     let e_inliers = ef.inliers.iter().filter(|b| **b).count();
@@ -580,11 +591,8 @@ mod tests {
             let s = RansacSettings {
                 th2: 1.0,
                 cauchy2: 0.25,
-                confidence: 0.999,
-                min_iterations: 0,
-                max_iterations: 3000,
-                seed,
                 refine: true,
+                budget: SampleBudget { confidence: 0.999, min_iterations: 0, max_iterations: 3000, seed },
             };
             let sh = RansacSettings { th2: 1.56, ..s };
             // (motion, inliers, samples) of both models with `batch` samples scored ahead.

@@ -7,7 +7,6 @@ use super::refine::{Correspondences, Loss};
 use super::{PnpOptions, PnpResult, Status};
 use crate::camera::Pinhole;
 use crate::lie::{SE3, SO3};
-pub use crate::sampling::{required_iterations, sampler};
 use crate::sampling::{sample_loop, SampleBudget};
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 

@@ -7,7 +7,7 @@
 use super::five_point::five_point;
 use super::Views;
 use crate::lie::{hat, SO3};
-use super::sampling::RansacSettings;
+use super::RansacSettings;
 use crate::sampling::{sample_loop, MAX_BATCH};
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
@@ -308,7 +308,7 @@ pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) ->
     let mut best: Option<Motion> = None;
     let iterations = sample_loop::<5, Vec<Hypothesis>>(
         n,
-        &s.budget(),
+        &s.budget,
         max_batch,
         |idx, best_cost| hypotheses(v, idx, s.th2, best_cost * LO_WINDOW),
         |sample, best_cost| {

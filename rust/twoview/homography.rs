@@ -4,7 +4,7 @@
 //! (up to eight) motions (Faugeras & Lustman 1988).
 
 use super::essential::Motion;
-use super::sampling::RansacSettings;
+use super::RansacSettings;
 use crate::sampling::{sample_loop, MAX_BATCH};
 use super::five_point::null_space;
 use super::Views;
@@ -186,7 +186,7 @@ pub(super) fn ransac_batched(v: &Views, s: &RansacSettings, max_batch: usize) ->
     let mut best: Option<Matrix3<f64>> = None;
     let iterations = sample_loop::<4, Hypothesis>(
         n,
-        &s.budget(),
+        &s.budget,
         max_batch,
         |idx, best_cost| hypothesis(v, idx, s.th2, best_cost),
         |h, best_cost| {
