@@ -82,8 +82,17 @@ def main(argv=None) -> int:
                    help="synthetic rendering with S x S rays per pixel, averaged (1: one "
                         "ray per pixel, which aliases fine texture; 2: as a sensor's "
                         "pixel area, README accuracy)")
+    p.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
+                   help="a configuration override on top of the preset, e.g. "
+                        "frontend__max_features=2000 (repeatable)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    overrides = {}
+    for item in args.override:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--override expects KEY=JSON, got {item!r}")
+        overrides[key] = json.loads(value)
 
     rows: List[tuple] = []
     root = shared_sequences()
@@ -108,7 +117,8 @@ def main(argv=None) -> int:
     for name, camera, frames, gt in rows:
         results[name] = {}
         for fe, rf in configs:
-            r = run_one(camera, frames, gt, preset=args.preset, frontend=fe, refine=rf)
+            r = run_one(camera, frames, gt, preset=args.preset, frontend=fe, refine=rf,
+                        **overrides)
             results[name][f"{fe}/{rf}"] = r
             msg = r.get("error") or (f"ATE {r['ate_m']:.3f} m ({r['ate_pct']:.2f} %), "
                                      f"{r['placed']}/{r['frames']} placed, {r['fps']:.1f} fps")

@@ -25,6 +25,7 @@ numpy's linear algebra around it) and repeatable, so its tests read captured inp
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from typing import Dict, List, Optional, Sequence
 
@@ -40,10 +41,12 @@ from mambavo.final_ba import inputs_to_arrays, read_inputs, refine_poses, refine
 
 def capture(seed: int, width: int, height: int, motion: str, frames: int,
             rates: Optional[Sequence[float]] = None,
-            supersample: int = 1) -> Dict[str, np.ndarray]:
+            supersample: int = 1,
+            overrides: Optional[Dict[str, object]] = None) -> Dict[str, np.ndarray]:
     """The final BA's inputs of one ``anchored_ba`` run, as arrays (``rates``: the
     generator's (translation m/s, yaw rad/s, pitch/roll rad) instead of the motion's;
-    ``supersample``: the generator's rays per pixel side)."""
+    ``supersample``: the generator's rays per pixel side; ``overrides``: configuration
+    overrides on top of the preset, e.g. ``{"frontend__max_features": 2000}``)."""
     seq = make_sequence(seed, frames, width=width, height=height, motion=motion,
                         scene="boxes", noise=1.0, rates=rates, supersample=supersample)
     seen: List[Dict[str, np.ndarray]] = []
@@ -55,7 +58,7 @@ def capture(seed: int, width: int, height: int, motion: str, frames: int,
 
     odometry_module.refine_poses = spy
     try:
-        odo = Odometry(camera=seq.camera, preset="anchored_ba")
+        odo = Odometry(camera=seq.camera, preset="anchored_ba", **(overrides or {}))
         for f in seq:
             odo.track(f.image, f.timestamp)
         res = odo.finish()
@@ -66,6 +69,25 @@ def capture(seed: int, width: int, height: int, motion: str, frames: int,
     gt = seq.ground_truth
     return dict(seen[-1], gt_T_wc=gt.matrices, gt_timestamps=gt.timestamps,
                 run_ate=np.array(ate(gt, res.trajectory).rmse / gt.path_length))
+
+
+def truth_poses(T_cw: Dict[int, np.ndarray], gt: Trajectory) -> Dict[int, np.ndarray]:
+    """The ground truth's ``T_cw`` for every frame of the history, scaled so that the
+    path has the tracker's length (the final BA sets its scale back to its start's)."""
+    T_wc = np.asarray(gt.matrices, np.float64)
+    keys = sorted(k for k in T_cw if np.all(np.isfinite(T_cw[k])))
+    scale = 1.0
+    if len(keys) >= 2:      # the tracker placed frames: its scale
+        own = np.array([np.linalg.inv(T_cw[k])[:3, 3] for k in keys])
+        true = T_wc[keys, :3, 3]
+        scale = (np.sum(np.linalg.norm(np.diff(own, axis=0), axis=1))
+                 / max(np.sum(np.linalg.norm(np.diff(true, axis=0), axis=1)), 1e-12))
+    out = {}
+    for k in range(len(T_wc)):
+        T = T_wc[k].copy()
+        T[:3, 3] *= scale
+        out[k] = np.linalg.inv(T)
+    return out
 
 
 def ate_of(result, gt: Trajectory) -> float:
@@ -101,15 +123,27 @@ def main() -> None:
                    help="the generator's rates (e.g. 0.21 0.73 0.3: TUM fr1/360's)")
     c.add_argument("--supersample", type=int, default=1, metavar="S",
                    help="render S x S rays per pixel, averaged (the generator's option)")
+    c.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
+                   help="a configuration override on top of anchored_ba, e.g. "
+                        "frontend__max_features=2000 (repeatable)")
     c.add_argument("--out", required=True)
     s = sub.add_parser("solve")
     s.add_argument("path")
     s.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="final_ba options for one more solve (repeat for several)")
+    s.add_argument("--truth-start", action="store_true",
+                   help="also solve from the ground-truth poses (the tracks' floor: no "
+                        "global start, no drift hypotheses)")
     args = ap.parse_args()
     if args.cmd == "capture":
+        overrides = {}
+        for item in args.override:
+            key, sep, value = item.partition("=")
+            if not sep:
+                ap.error(f"--override expects KEY=JSON, got {item!r}")
+            overrides[key] = json.loads(value)
         arrays = capture(args.seed, args.width, args.height, args.motion, args.frames,
-                         args.rates, args.supersample)
+                         args.rates, args.supersample, overrides)
         np.savez_compressed(args.out, **arrays)
         print(f"{args.out}: {len(arrays['frame_index'])} frames, {len(arrays['ids'])} "
               f"observations; the run's ATE {100 * float(arrays['run_ate']):.2f} % of the path")
@@ -119,7 +153,14 @@ def main() -> None:
     configs += [(item, _final_ba_config(item)) for item in args.set]
     for label, cfg in configs:
         r = refine_poses(history, T_cw, K, cfg)
-        print(f"{label:40s} {r.status:28s} ATE {100 * ate_of(r, gt):.2f} % of the path")
+        print(f"{label:40s} {r.status:28s} ATE {100 * ate_of(r, gt):.2f} % of the path "
+              f"(final cost {r.final_cost:.1f})")
+    if args.truth_start:
+        cfg = dataclasses.replace(configs[0][1], global_start=False, global_drift_deg=())
+        r = refine_poses(history, truth_poses(T_cw, gt), K, cfg)
+        print(f"{'from the true poses':40s} {r.status:28s} ATE {100 * ate_of(r, gt):.2f} % "
+              f"of the path (final cost {r.final_cost:.1f}; {r.edges} observations, "
+              f"{r.points} points)")
 
 
 if __name__ == "__main__":
