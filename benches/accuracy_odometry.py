@@ -61,6 +61,7 @@ def run_one(camera, frames, ground_truth, **overrides) -> Dict:
             "path_m": length, "placed": int(res.placed.sum()), "frames": len(frames),
             "keyframes": int(res.stats.get("keyframes", 0)),
             "reinitialisations": int(res.stats.get("reinitialisations", 0)),
+            "top_ups": int(res.stats.get("top_ups", 0)),
             "fps": len(frames) / wall}
 
 
@@ -121,7 +122,8 @@ def main(argv=None) -> int:
                         **overrides)
             results[name][f"{fe}/{rf}"] = r
             msg = r.get("error") or (f"ATE {r['ate_m']:.3f} m ({r['ate_pct']:.2f} %), "
-                                     f"{r['placed']}/{r['frames']} placed, {r['fps']:.1f} fps")
+                                     f"{r['placed']}/{r['frames']} placed, {r['fps']:.1f} fps, "
+                                     f"{r['top_ups']} top-ups")
             print(f"{name:28s} {fe}/{rf:5s} {msg}", flush=True)
 
     head = "| sequence | " + " | ".join(f"{fe} / {rf}" for fe, rf in configs) + " |"

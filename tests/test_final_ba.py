@@ -373,6 +373,29 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
     assert ate(gt, res.trajectory).rmse / gt.path_length < 0.01
 
 
+@pytest.mark.parametrize("width, height", [(640, 480), (320, 240)])
+def test_the_initialisation_tops_up_after_the_same_turn_at_every_resolution(width, height):
+    """``init.top_up_flow_rad`` is relative to the focal length: the 2.2 rad/s preset turns
+    4.2 deg a frame, 33-45 px at 640x480 and 19-22 px at 320x240, and both top up while
+    waiting for parallax (until session 25 the threshold was 25 px at every size and
+    320x240 never did). With the threshold at 25 px' worth at 320x240 it does not."""
+    from mambavo.data.synthetic import make_sequence
+
+    seq = make_sequence(2, 12, width=width, height=height, motion="rotation",
+                        scene="boxes", noise=1.0)
+    fx = seq.camera.intrinsics[0]
+
+    def top_ups(**overrides):
+        odo = Odometry(camera=seq.camera, preset="anchored_ba", **overrides)
+        for f in seq:
+            odo.track(f.image, f.timestamp)
+        return odo.finish().stats.get("top_ups", 0)
+
+    assert top_ups() >= 1          # 12 frames: 1 at 640x480, 5 at 320x240 (session 25)
+    if width == 320:
+        assert top_ups(init__top_up_flow_rad=25.0 / fx) == 0
+
+
 def test_global_starts_run_only_while_the_history_holds_the_bootstrap(monkeypatch):
     """They guard against a wrong or late bootstrap: a history that began after the
     map's bootstrap (a long run) is solved from the tracker's start alone."""

@@ -227,21 +227,26 @@ class InitConfig:
     #: seed. A clear win (2x) is not checked: over a few frames the solve can be the one
     #: that is wrong (session 22, docs/odometry.md, known limitations, item 13 (c)).
     multi_view_decision_deg: float = 15.0
-    #: While waiting for parallax with the image moving more than ``top_up_flow_px`` per
-    #: frame (the last pair's rotation-only fit, median), a frame that keeps fewer tracks
+    #: While waiting for parallax with the image moving more than ``top_up_flow_rad`` per
+    #: frame (the median flow of the last pair's rotation-only fit divided by the focal
+    #: length fx, about the turn per frame in radians), a frame that keeps fewer tracks
     #: than ``top_up_tracks`` detects new features (0: never). Otherwise only the
     #: reference's tracks are followed, and on fast turns they leave the view within a few
     #: frames: consecutive frames then share as few as 11 tracks (synthetic 2.2 rad/s
     #: preset, 640x480: 17-50 px per frame), too few for the final BA to link them
     #: (``final_ba.global_start``). Slower (fr1/360-rate turns at 640x480 reach 15-20
     #: px) it does nothing: the bootstrap's outcomes there are sensitive to any change of
-    #: the tracked set.
+    #: the tracked set. 0.0547 is 25 px at fx = 457 px (640x480, 70 deg field of view);
+    #: relative to the focal length because the tracks leave the view after a given turn
+    #: whatever the resolution (until session 25 it was 25 px at every size, and at
+    #: 320x240 the 2.2 rad/s preset's 19-22 px a frame never topped up; docs/odometry.md,
+    #: known limitations, item 15).
     top_up_tracks: int = 0
-    top_up_flow_px: float = 25.0
+    top_up_flow_rad: float = 0.0547
 
     def validate(self) -> None:
         _integers(self, "min_triangulated", "max_frames", "min_tracks", "top_up_tracks")
-        _non_negative(self, "top_up_tracks", "top_up_flow_px")
+        _non_negative(self, "top_up_tracks", "top_up_flow_rad")
         _positive(self, "min_parallax_deg", "min_triangulated", "threshold_px", "max_frames",
                   "min_tracks")
         _non_negative(self, "rotation_ratio", "rotation_slack_px", "rotation_refusals",

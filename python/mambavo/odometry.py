@@ -928,7 +928,8 @@ class Odometry:
             self.matcher.accept(keep)
             rec.kind = "pending"
             rec.obs = obs.subset(keep)
-            if self._init_flow > ic.top_up_flow_px and int(keep.sum()) < ic.top_up_tracks:
+            if self._init_flow > ic.top_up_flow_rad * self.K[0] and \
+                    int(keep.sum()) < ic.top_up_tracks:
                 # The image moves fast: the reference's tracks leave the view within a
                 # few frames, so new ones keep consecutive frames linked for the final BA.
                 rec.obs = Observations.concat(rec.obs, self.matcher.make_keyframe())
