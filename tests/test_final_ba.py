@@ -376,9 +376,10 @@ def test_anchored_ba_on_the_2_2_rad_s_turns_places_every_frame_within_1_percent(
 @pytest.mark.parametrize("width, height", [(640, 480), (320, 240)])
 def test_the_initialisation_tops_up_after_the_same_turn_at_every_resolution(width, height):
     """``init.top_up_flow_rad`` is relative to the focal length: the 2.2 rad/s preset turns
-    4.2 deg a frame, 33-45 px at 640x480 and 19-22 px at 320x240, and both top up while
-    waiting for parallax (until session 25 the threshold was 25 px at every size and
-    320x240 never did). With the threshold at 25 px' worth at 320x240 it does not."""
+    4.2 deg a frame, 28-48 px at 640x480 and 15-24 px at 320x240, and both top up while
+    waiting for parallax (until session 25 the threshold was 25 px at every size, and at
+    320x240 a run topped up 0-16 times instead of 47-66). With the threshold at 25 px'
+    worth at 320x240 these 12 frames do not."""
     from mambavo.data.synthetic import make_sequence
 
     seq = make_sequence(2, 12, width=width, height=height, motion="rotation",

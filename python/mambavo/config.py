@@ -239,7 +239,7 @@ class InitConfig:
     #: the tracked set. 0.0547 is 25 px at fx = 457 px (640x480, 70 deg field of view);
     #: relative to the focal length because the tracks leave the view after a given turn
     #: whatever the resolution (until session 25 it was 25 px at every size, and at
-    #: 320x240 the 2.2 rad/s preset's 19-22 px a frame never topped up; docs/odometry.md,
+    #: 320x240 the 2.2 rad/s preset's 15-24 px a frame seldom topped up; docs/odometry.md,
     #: known limitations, item 15).
     top_up_tracks: int = 0
     top_up_flow_rad: float = 0.0547
