@@ -31,6 +31,7 @@ from mambavo.data import load_sequence
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import ate
 from mambavo.odometry import Odometry
+from _overrides import add_override_argument, parse_overrides
 from _paths import shared_sequences
 
 REAL = ["tartanair_189", "kitti06_0000-0050", "hololens_000"]
@@ -83,17 +84,10 @@ def main(argv=None) -> int:
                    help="synthetic rendering with S x S rays per pixel, averaged (1: one "
                         "ray per pixel, which aliases fine texture; 2: as a sensor's "
                         "pixel area, README accuracy)")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
-                   help="a configuration override on top of the preset, e.g. "
-                        "frontend__max_features=2000 (repeatable)")
+    add_override_argument(p, "frontend__max_features=2000")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    overrides = {}
-    for item in args.override:
-        key, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--override expects KEY=JSON, got {item!r}")
-        overrides[key] = json.loads(value)
+    overrides = parse_overrides(args.override, p)
 
     rows: List[tuple] = []
     root = shared_sequences()

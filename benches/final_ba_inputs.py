@@ -37,6 +37,7 @@ from mambavo.config import Config
 from mambavo.data.synthetic import make_sequence
 from mambavo.eval import Trajectory, ate
 from mambavo.final_ba import inputs_to_arrays, read_inputs, refine_poses, refined_trajectory
+from _overrides import add_override_argument, parse_overrides
 
 
 def capture(seed: int, width: int, height: int, motion: str, frames: int,
@@ -123,9 +124,7 @@ def main() -> None:
                    help="the generator's rates (e.g. 0.21 0.73 0.3: TUM fr1/360's)")
     c.add_argument("--supersample", type=int, default=1, metavar="S",
                    help="render S x S rays per pixel, averaged (the generator's option)")
-    c.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
-                   help="a configuration override on top of anchored_ba, e.g. "
-                        "frontend__max_features=2000 (repeatable)")
+    add_override_argument(c, "frontend__max_features=2000")
     c.add_argument("--out", required=True)
     s = sub.add_parser("solve")
     s.add_argument("path")
@@ -136,12 +135,7 @@ def main() -> None:
                         "global start, no drift hypotheses)")
     args = ap.parse_args()
     if args.cmd == "capture":
-        overrides = {}
-        for item in args.override:
-            key, sep, value = item.partition("=")
-            if not sep:
-                ap.error(f"--override expects KEY=JSON, got {item!r}")
-            overrides[key] = json.loads(value)
+        overrides = parse_overrides(args.override, c)
         arrays = capture(args.seed, args.width, args.height, args.motion, args.frames,
                          args.rates, args.supersample, overrides)
         np.savez_compressed(args.out, **arrays)

@@ -36,6 +36,7 @@ from mambavo.eval.trajectory import Trajectory
 from mambavo.eval.transforms import rotation_angle
 from mambavo.odometry import Odometry
 from mambavo.vo_geometry import from_pose7, invert
+from _overrides import add_override_argument, parse_overrides
 
 MOTIONS = ["slow", "fast", "rotation"]
 FR360 = (0.21, 0.73, 0.3)
@@ -124,14 +125,11 @@ def main() -> None:
                     metavar=("M_PER_S", "YAW_RAD_PER_S", "TILT_RAD"),
                     help="rates of the rotation-heavy walk (default: TUM fr1/360's)")
     ap.add_argument("--preset", default="default", help="configuration preset, e.g. anchored")
-    ap.add_argument("--override", action="append", default=[], metavar="KEY=JSON",
-                    help="a configuration override, e.g. ba__anchor_keyframes=4")
+    add_override_argument(ap, "ba__anchor_keyframes=4")
     ap.add_argument("--json", help="also write the rows as JSON here")
     args = ap.parse_args()
-    overrides = {"preset": args.preset, "keyframe__window": 90}
-    for o in args.override:
-        k, v = o.split("=", 1)
-        overrides[k] = json.loads(v)
+    overrides = {"preset": args.preset, "keyframe__window": 90,
+                 **parse_overrides(args.override, ap)}
     print("# Tracker vs. the floor of its own observations (`benches/tracker_floor.py`)\n")
     print(f"Machine: {platform.machine()}, Python {platform.python_version()}. Overrides: "
           f"`{overrides}`; rotation rates {tuple(args.rotation_rates)}. See the docstring.\n")
