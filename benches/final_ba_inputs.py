@@ -72,23 +72,10 @@ def capture(seed: int, width: int, height: int, motion: str, frames: int,
                 run_ate=np.array(ate(gt, res.trajectory).rmse / gt.path_length))
 
 
-def truth_poses(T_cw: Dict[int, np.ndarray], gt: Trajectory) -> Dict[int, np.ndarray]:
-    """The ground truth's ``T_cw`` for every frame of the history, scaled so that the
-    path has the tracker's length (the final BA sets its scale back to its start's)."""
-    T_wc = np.asarray(gt.matrices, np.float64)
-    keys = sorted(k for k in T_cw if np.all(np.isfinite(T_cw[k])))
-    scale = 1.0
-    if len(keys) >= 2:      # the tracker placed frames: its scale
-        own = np.array([np.linalg.inv(T_cw[k])[:3, 3] for k in keys])
-        true = T_wc[keys, :3, 3]
-        scale = (np.sum(np.linalg.norm(np.diff(own, axis=0), axis=1))
-                 / max(np.sum(np.linalg.norm(np.diff(true, axis=0), axis=1)), 1e-12))
-    out = {}
-    for k in range(len(T_wc)):
-        T = T_wc[k].copy()
-        T[:3, 3] *= scale
-        out[k] = np.linalg.inv(T)
-    return out
+def truth_poses(gt: Trajectory) -> Dict[int, np.ndarray]:
+    """The ground truth's ``T_cw`` by frame index (the final BA keeps its start's scale,
+    and the ATE aligns by a similarity, so the tracker's scale does not matter)."""
+    return dict(enumerate(np.linalg.inv(np.asarray(gt.matrices, np.float64))))
 
 
 def ate_of(result, gt: Trajectory) -> float:
@@ -151,7 +138,7 @@ def main() -> None:
               f"(final cost {r.final_cost:.1f})")
     if args.truth_start:
         cfg = dataclasses.replace(configs[0][1], global_start=False, global_drift_deg=())
-        r = refine_poses(history, truth_poses(T_cw, gt), K, cfg)
+        r = refine_poses(history, truth_poses(gt), K, cfg)
         print(f"{'from the true poses':40s} {r.status:28s} ATE {100 * ate_of(r, gt):.2f} % "
               f"of the path (final cost {r.final_cost:.1f}; {r.edges} observations, "
               f"{r.points} points)")

@@ -65,18 +65,17 @@ pub fn sample_loop<const K: usize, H: Send>(
     mut take: impl FnMut(&H, &mut f64) -> Option<usize>,
 ) -> usize {
     use rayon::prelude::*;
-    let s = budget;
-    let mut rng = sampler(s.seed);
+    let mut rng = sampler(budget.seed);
     let mut best_cost = f64::INFINITY;
-    let mut needed = s.max_iterations;
+    let mut needed = budget.max_iterations;
     let mut iterations = 0;
     let mut batch = FIRST_BATCH.min(max_batch.max(1));
     let go_on = |iterations: usize, needed: usize| {
-        iterations < s.max_iterations && (iterations < s.min_iterations || iterations < needed)
+        iterations < budget.max_iterations && (iterations < budget.min_iterations || iterations < needed)
     };
     while go_on(iterations, needed) {
         // The serial loop draws at most this many more samples before it stops.
-        let left = s.max_iterations.min(needed.max(s.min_iterations)) - iterations;
+        let left = budget.max_iterations.min(needed.max(budget.min_iterations)) - iterations;
         let samples: Vec<[usize; K]> = (0..batch.min(left)).map(|_| rng.sample::<K>(n)).collect();
         let bound = best_cost;
         let scored: Vec<H> = if n >= PARALLEL_MIN_POINTS && samples.len() > 1 {
@@ -90,7 +89,7 @@ pub fn sample_loop<const K: usize, H: Send>(
             }
             iterations += 1;
             if let Some(k) = take(h, &mut best_cost) {
-                needed = required_iterations(k as f64 / n as f64, K as i32, s.confidence, s.max_iterations);
+                needed = required_iterations(k as f64 / n as f64, K as i32, budget.confidence, budget.max_iterations);
             }
         }
         batch = (2 * batch).min(max_batch.max(1));

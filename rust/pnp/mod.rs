@@ -29,7 +29,6 @@ use crate::error::{Error, Result};
 use crate::lie::SE3;
 use nalgebra::{Vector2, Vector3};
 
-pub use crate::sampling::sampler;
 pub use ransac::chance_inliers;
 
 /// Outcome of a robust solve.
